@@ -1,0 +1,206 @@
+"""Gaussian-process kernels and posteriors.
+
+A kernel is a small `equinox.Module` that writes `evaluate(x1, x2)` for ONE pair of
+points; the base class double-vmaps it into a matrix (the tinygp way). Positive
+hyperparameters are stored as logs, so any real pytree leaf is a valid kernel and an
+unconstrained optimiser can move them.
+
+Observation noise (`White`) belongs to the training set, not to the function: it
+adds to the diagonal of `gram(X)` and never to a cross-covariance `k(X1, X2)`, so a
+query that coincides with a training input gets the noise-free covariance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+__all__ = [
+    "Kernel", "RBF", "Linear", "Bias", "White", "Sum",
+    "GPPosterior", "condition", "cholesky", "log_marginal_likelihood",
+]
+
+DEFAULT_JITTER = 1e-6
+
+
+def _log(value) -> jax.Array:
+    value = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(value)) or np.any(value <= 0):
+        raise ValueError(f"kernel hyperparameters must be finite and > 0, got {value}")
+    return jnp.asarray(np.log(value))
+
+
+class Kernel(eqx.Module):
+    """Base class: subclasses implement `evaluate(x1, x2)`; (d,), (d,) -> ()."""
+
+    def evaluate(self, x1: jax.Array, x2: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+    def noise(self) -> jax.Array:
+        """Observation-noise variance this kernel adds to `gram`'s diagonal; ()."""
+        return jnp.zeros(())
+
+    def __call__(self, X1: jax.Array, X2: jax.Array) -> jax.Array:
+        """Cross-covariance, noise-free; (n, d), (m, d) -> (n, m)."""
+        return jax.vmap(lambda a: jax.vmap(lambda b: self.evaluate(a, b))(X2))(X1)
+
+    def cross(self, x: jax.Array, X: jax.Array) -> jax.Array:
+        """Covariances of one point with a set; (d,), (n, d) -> (n,)."""
+        return jax.vmap(lambda b: self.evaluate(x, b))(X)
+
+    def gram(self, X: jax.Array, jitter: float = DEFAULT_JITTER) -> jax.Array:
+        """Training covariance k(X, X) + (noise + jitter) I; (n, d) -> (n, n)."""
+        K = self(X, X)
+        return K + (self.noise() + jitter) * jnp.eye(X.shape[0], dtype=K.dtype)
+
+    def __add__(self, other: Kernel) -> Sum:
+        return Sum(self, other)
+
+
+class RBF(Kernel):
+    """variance * exp(-|(x1 - x2) / lengthscale|^2 / 2); `lengthscale` () or (d,) (ARD)."""
+
+    log_variance: jax.Array
+    log_inv_lengthscale: jax.Array
+
+    def __init__(self, variance=1.0, lengthscale=1.0):
+        self.log_variance = _log(variance)
+        self.log_inv_lengthscale = -_log(lengthscale)
+
+    def evaluate(self, x1, x2):
+        r2 = jnp.sum(((x1 - x2) * jnp.exp(self.log_inv_lengthscale)) ** 2)
+        return jnp.exp(self.log_variance) * jnp.exp(-0.5 * r2)
+
+
+class Linear(Kernel):
+    """variance * x1 . x2."""
+
+    log_variance: jax.Array
+
+    def __init__(self, variance=1.0):
+        self.log_variance = _log(variance)
+
+    def evaluate(self, x1, x2):
+        return jnp.exp(self.log_variance) * jnp.dot(x1, x2)
+
+
+class Bias(Kernel):
+    """Constant covariance `variance` between every pair."""
+
+    log_variance: jax.Array
+
+    def __init__(self, variance=1.0):
+        self.log_variance = _log(variance)
+
+    def evaluate(self, x1, x2):
+        return jnp.exp(self.log_variance).astype(jnp.result_type(x1, x2))
+
+
+class White(Kernel):
+    """Independent observation noise of `variance` (diagonal of `gram` only)."""
+
+    log_variance: jax.Array
+
+    def __init__(self, variance=1.0):
+        self.log_variance = _log(variance)
+
+    def evaluate(self, x1, x2):
+        return jnp.zeros((), jnp.result_type(x1, x2))
+
+    def noise(self):
+        return jnp.exp(self.log_variance)
+
+
+class Sum(Kernel):
+    """k1 + k2 (noise adds too)."""
+
+    k1: Kernel
+    k2: Kernel
+
+    def evaluate(self, x1, x2):
+        return self.k1.evaluate(x1, x2) + self.k2.evaluate(x1, x2)
+
+    def noise(self):
+        return self.k1.noise() + self.k2.noise()
+
+
+def cholesky(K: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of a (jittered) covariance; (n, n) -> (n, n)."""
+    return jnp.linalg.cholesky(K)
+
+
+def _is_concrete(a) -> bool:
+    return not isinstance(a, jax.core.Tracer)
+
+
+def _check_xy(X, Y) -> None:
+    if X.ndim != 2:
+        raise ValueError(f"inputs X must have shape (N, d), got {X.shape}")
+    if Y.ndim != 2 or Y.shape[0] != X.shape[0]:
+        raise ValueError(f"targets Y must have shape (N, D) with N = {X.shape[0]}, got {Y.shape}")
+    for name, a in (("X", X), ("Y", Y)):
+        if _is_concrete(a) and not bool(jnp.all(jnp.isfinite(a))):
+            raise ValueError(f"{name} contains non-finite values")
+
+
+def log_marginal_likelihood(kernel: Kernel, X: jax.Array, Y: jax.Array,
+                            log_scales: jax.Array | None = None,
+                            jitter: float = DEFAULT_JITTER) -> jax.Array:
+    """log p(Y | X) of D independent GP outputs sharing `kernel`; (N, d), (N, D) -> ().
+
+    Output j is y_j = f_j / w_j with w = exp(`log_scales`) (D,) (GPDM's W), so
+    log p = N sum log w - ND/2 log 2pi - D/2 log|K| - 1/2 tr(K^-1 Y W^2 Y^T).
+    """
+    N, D = Y.shape
+    L = cholesky(kernel.gram(X, jitter))
+    Yw = Y if log_scales is None else Y * jnp.exp(log_scales)
+    A = jsl.solve_triangular(L, Yw, lower=True)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
+    lw = 0.0 if log_scales is None else N * jnp.sum(log_scales)
+    return lw - 0.5 * N * D * math.log(2 * math.pi) - 0.5 * D * logdet - 0.5 * jnp.sum(A * A)
+
+
+class GPPosterior(eqx.Module):
+    """A GP conditioned on training data, with the factors prediction reuses.
+
+    kernel; X (N, d) training inputs; chol (N, N) lower factor of gram(X);
+    alpha (N, D) = gram(X)^-1 (Y - offset); offset (D,) the prior mean.
+    """
+
+    kernel: Kernel
+    X: jax.Array
+    chol: jax.Array
+    alpha: jax.Array
+    offset: jax.Array
+
+    def mean(self, x: jax.Array) -> jax.Array:
+        """Posterior mean at one point; (d,) -> (D,)."""
+        return self.offset + self.kernel.cross(x, self.X) @ self.alpha
+
+    def variance(self, x: jax.Array, noisy: bool = False) -> jax.Array:
+        """Posterior variance of f (plus the noise if `noisy`) at one point; (d,) -> ()."""
+        v = jsl.solve_triangular(self.chol, self.kernel.cross(x, self.X), lower=True)
+        var = self.kernel.evaluate(x, x) - jnp.dot(v, v)
+        return var + self.kernel.noise() if noisy else var
+
+    def astype(self, dtype) -> GPPosterior:
+        """The same posterior with every float leaf cast (e.g. float32 for tracking)."""
+        return jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, self)
+
+
+def condition(kernel: Kernel, X: jax.Array, Y: jax.Array, offset: jax.Array | None = None,
+              jitter: float = DEFAULT_JITTER) -> GPPosterior:
+    """Condition `kernel` on (X (N, d), Y (N, D)); `offset` (D,) prior mean, default 0."""
+    X, Y = jnp.asarray(X), jnp.asarray(Y)
+    _check_xy(X, Y)
+    offset = jnp.zeros(Y.shape[1], Y.dtype) if offset is None else jnp.asarray(offset, Y.dtype)
+    if offset.shape != (Y.shape[1],):
+        raise ValueError(f"offset must have shape ({Y.shape[1]},), got {offset.shape}")
+    L = cholesky(kernel.gram(X, jitter))
+    alpha = jsl.cho_solve((L, True), Y - offset)
+    return GPPosterior(kernel, X, L, alpha, offset)
