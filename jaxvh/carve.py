@@ -1,0 +1,443 @@
+"""Voxel grids and shape-from-silhouette carving (the visual hull), coarse to fine.
+
+A voxel is occupied iff its centre projects inside the silhouette of every
+camera. A centre that projects outside a camera's image (or lies behind it) is
+carved away by default (`outside="carve"`, the textbook hull: the intersection
+of the silhouette cones); `outside="keep"` lets such a camera abstain instead,
+for rigs whose images do not cover the whole grid.
+
+Speed comes from a coarse level: the grid is cut into cells of `block`^3 voxels;
+the box spanned by a cell's voxel centres is projected into every camera once per
+rig (`plan`) and a summed-area table of each silhouette tells per frame whether a
+cell's image rectangle holds no silhouette pixel (cell empty), only silhouette
+pixels (cell full), or both. Only the cells in the last, partial, case are carved
+voxel by voxel, from a fixed-size list (static shapes); a list that overflows is
+reported in `SparseHull.overflow` and raised by `visual_hull`, never truncated
+silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvh.cameras import Rig, project, project_camera
+
+EMPTY, PARTIAL, FULL = 0, 1, 2
+# A voxel centre may project up to this many pixels outside its cell's corner
+# rectangle under lens distortion; the margin keeps the coarse test conservative.
+RECT_MARGIN_PX = 1.0
+# Coarse tests count silhouette pixels in blocks of this many pixels squared.
+PIXEL_BLOCK = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """A regular voxel grid: `origin` is the corner (min x, y, z) in metres."""
+
+    origin: tuple[float, float, float]
+    voxel_size: float
+    shape: tuple[int, int, int]
+
+    def __post_init__(self):
+        if len(self.origin) != 3 or not np.all(np.isfinite(self.origin)):
+            raise ValueError(f"grid origin must be 3 finite numbers, got {self.origin}")
+        if not (np.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise ValueError(f"grid voxel_size must be positive, got {self.voxel_size}")
+        if len(self.shape) != 3 or min(self.shape) < 1:
+            raise ValueError(f"grid shape must be 3 positive ints, got {self.shape}")
+        object.__setattr__(self, "origin", tuple(float(o) for o in self.origin))
+        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+
+    @property
+    def n_voxels(self) -> int:
+        return int(np.prod(self.shape))
+
+    def centres(self) -> np.ndarray:
+        """(nx, ny, nz, 3) voxel centres in metres."""
+        axes = [o + (np.arange(n) + 0.5) * self.voxel_size
+                for o, n in zip(self.origin, self.shape)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+    def corners(self) -> np.ndarray:
+        """(8, 3) corners of the grid's box in metres."""
+        lo = np.asarray(self.origin)
+        hi = lo + np.asarray(self.shape) * self.voxel_size
+        return np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+                         for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+def studio_grid(voxel_size: float = 0.01, size=(2.0, 2.0, 2.0)) -> Grid:
+    """The capture area: a box of `size` metres centred on the origin, on the floor."""
+    shape = tuple(int(round(s / voxel_size)) for s in size)
+    return Grid((-size[0] / 2, -size[1] / 2, 0.0), voxel_size, shape)
+
+
+class CarvePlan(eqx.Module):
+    """Everything about a (rig, grid) pair that does not change between frames.
+
+    tests: per camera and coarse cell, where to read the block summed-area table
+    and the areas to compare with; the grid, block and list sizes are static.
+    """
+
+    rig: Rig
+    tests: "_CellTests"
+    grid: Grid = eqx.field(static=True)
+    block: int = eqx.field(static=True)
+    max_partial: int = eqx.field(static=True)
+    max_boundary: int = eqx.field(static=True)
+    outside: str = eqx.field(static=True)
+
+    @property
+    def cells_shape(self) -> tuple[int, int, int]:
+        return tuple(s // self.block for s in self.grid.shape)
+
+
+class SparseHull(NamedTuple):
+    """A visual hull in coarse-to-fine form.
+
+    cell_state: (ncx, ncy, ncz) int8, EMPTY / PARTIAL / FULL per coarse cell.
+    slot_cell: (S,) int32 flat cell index of each listed cell (n_cells if unused);
+      the first max_partial slots hold partial cells, the rest full cells that
+      touch a non-full cell (they may hold surface voxels).
+    slot_occupancy: (S, b, b, b) bool voxel occupancy of each listed cell.
+    n_partial, n_boundary: () int32 how many cells needed a slot.
+    overflow: () bool, True iff some cell needed a slot and got none.
+    """
+
+    cell_state: jax.Array
+    slot_cell: jax.Array
+    slot_occupancy: jax.Array
+    n_partial: jax.Array
+    n_boundary: jax.Array
+    overflow: jax.Array
+
+
+def _cell_boxes(grid: Grid, block: int) -> np.ndarray:
+    """(n_cells, 8, 3) corners of the box spanned by each cell's voxel centres."""
+    ncells = [s // block for s in grid.shape]
+    lo = [grid.origin[a] + (np.arange(ncells[a]) * block + 0.5) * grid.voxel_size
+          for a in range(3)]
+    span = (block - 1) * grid.voxel_size
+    lx, ly, lz = np.meshgrid(*lo, indexing="ij")
+    base = np.stack([lx, ly, lz], -1).reshape(-1, 1, 3)
+    offs = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * span
+    return base + offs[None]
+
+
+def check_grid_seen(rig: Rig, grid: Grid) -> None:
+    """Raise ValueError if some camera does not see the grid at all."""
+    uv, z = project(rig, grid.corners())
+    uv, z = np.asarray(uv), np.asarray(z)
+    for c in range(rig.n_cameras):
+        front = z[c] > 0
+        if not front.any():
+            raise ValueError(f"camera {c} does not see the voxel grid: the grid is "
+                             "behind it")
+        u, v = uv[c, front, 0], uv[c, front, 1]
+        if front.all() and (u.max() < -0.5 or u.min() > rig.width - 0.5
+                            or v.max() < -0.5 or v.min() > rig.height - 0.5):
+            raise ValueError(f"camera {c} does not see the voxel grid: it projects "
+                             f"outside the {rig.width}x{rig.height} image")
+
+
+def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
+         max_boundary: int = 4096, outside: str = "carve") -> CarvePlan:
+    """Precompute the coarse cells' image rectangles for a static rig and grid.
+
+    block: coarse cell edge in voxels (must divide every grid dimension);
+    max_partial / max_boundary: fixed list sizes for partial cells and for full
+    cells on the hull's boundary; outside: "carve" or "keep" (module docstring).
+    """
+    if outside not in ("carve", "keep"):
+        raise ValueError(f"outside must be 'carve' or 'keep', got {outside!r}")
+    if block < 1 or any(s % block for s in grid.shape):
+        raise ValueError(f"block {block} must divide the grid shape {grid.shape}")
+    check_grid_seen(rig, grid)
+    boxes = jnp.asarray(_cell_boxes(grid, block), jnp.float32)
+    tests = jax.jit(lambda r, c: _cell_tests(_cell_rects(r, c), r.width, r.height))(
+        rig, boxes.reshape(-1, 3))
+    return CarvePlan(rig, tests, grid, block, max_partial, max_boundary, outside)
+
+
+def _cell_rects(rig: Rig, corners):
+    """(n_cells * 8, 3) box corners -> (C, n_cells, 4) int32 block ranges.
+
+    Each cell's image rectangle (corners' bounding box plus RECT_MARGIN_PX) as
+    inclusive ranges of PIXEL_BLOCK-sized pixel blocks (col0, col1, row0, row1).
+    """
+
+    def one_camera(K, R, t, dist):
+        uv, z = project_camera(K, R, t, dist, corners, rig.distorted)
+        uv = uv.reshape(-1, 8, 2)
+        behind = jnp.any(z.reshape(-1, 8) <= 1e-6, axis=1)
+        lo = jnp.floor((uv.min(axis=1) - RECT_MARGIN_PX + 0.5) / PIXEL_BLOCK)
+        hi = jnp.floor((uv.max(axis=1) + RECT_MARGIN_PX + 0.5) / PIXEL_BLOCK)
+        # A cell partly behind the camera gets a rectangle larger than the image,
+        # so that it is never classified as full or empty there.
+        big = 1e6
+        lo = jnp.where(behind[:, None], -big, jnp.clip(lo, -big, big))
+        hi = jnp.where(behind[:, None], big, jnp.clip(hi, -big, big))
+        return jnp.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], -1).astype(jnp.int32)
+
+    return jax.vmap(one_camera)(rig.K, rig.R, rig.t, rig.dist)
+
+
+def _block_table(silhouettes):
+    """(C, H, W) bool -> (C, Hb + 1, Wb + 1) float32 summed-area table of the
+    silhouette pixel counts of PIXEL_BLOCK x PIXEL_BLOCK blocks (zero first row/col).
+
+    Block counts are sums of strided slices (XLA's CPU reduces small inner axes
+    slowly); float32 keeps the table exact below 2^24 pixels.
+    """
+    C, H, W = silhouettes.shape
+    B = PIXEL_BLOCK
+    hb, wb = -(-H // B), -(-W // B)
+    s = jnp.pad(silhouettes, ((0, 0), (0, hb * B - H), (0, wb * B - W))).astype(jnp.uint8)
+    counts = sum(s[:, i::B, j::B] for i in range(B) for j in range(B))
+    table = jnp.cumsum(jnp.cumsum(counts.astype(jnp.float32), axis=1), axis=2)
+    return jnp.pad(table, ((0, 0), (1, 0), (1, 0)))
+
+
+class _CellTests(NamedTuple):
+    """Per (camera, cell): flat indices of the 4 table corners (+ + - -), the pixel
+    area of the block rectangle, and the part of it outside the image."""
+
+    corners: jax.Array        # (4, C, n_cells) int32
+    area: jax.Array           # (C, n_cells) float32
+    outside_area: jax.Array   # (C, n_cells) float32
+
+
+def _cell_tests(rects, width: int, height: int) -> _CellTests:
+    """(C, n_cells, 4) block ranges -> the gathers and areas of the coarse test."""
+    B = PIXEL_BLOCK
+    hb, wb = -(-height // B), -(-width // B)
+    c0, c1, r0, r1 = (rects[..., i] for i in range(4))
+    cc0, cc1 = jnp.clip(c0, 0, wb), jnp.clip(c1 + 1, 0, wb)
+    rr0, rr1 = jnp.clip(r0, 0, hb), jnp.clip(r1 + 1, 0, hb)
+    cam = (jnp.arange(rects.shape[0], dtype=jnp.int32) * ((hb + 1) * (wb + 1)))[:, None]
+    at = lambda r, c: cam + r * (wb + 1) + c
+    area = ((c1 - c0 + 1) * B).astype(jnp.float32) * ((r1 - r0 + 1) * B)
+    in_w = jnp.clip((c1 + 1) * B, 0, width) - jnp.clip(c0 * B, 0, width)
+    in_h = jnp.clip((r1 + 1) * B, 0, height) - jnp.clip(r0 * B, 0, height)
+    return _CellTests(jnp.stack([at(rr1, cc1), at(rr0, cc0), at(rr0, cc1), at(rr1, cc0)]),
+                      area, area - in_w.astype(jnp.float32) * in_h)
+
+
+def _classify_cells(p: CarvePlan, silhouettes):
+    """(n_cells,) int8 EMPTY / PARTIAL / FULL from the block summed-area tables."""
+    table = _block_table(silhouettes).reshape(-1)
+    g = table.at[p.tests.corners].get(mode="promise_in_bounds")
+    inside = g[0] + g[1] - g[2] - g[3]
+    if p.outside == "keep":  # pixels beyond the image count as silhouette
+        inside = inside + p.tests.outside_area
+    empty = jnp.any(inside == 0, axis=0)
+    full = jnp.all(inside == p.tests.area, axis=0)
+    return jnp.where(empty, EMPTY, jnp.where(full, FULL, PARTIAL)).astype(jnp.int8)
+
+
+def _local_offsets(block: int) -> jax.Array:
+    """(block^3, 3) int32 voxel offsets inside a cell, x-major."""
+    r = jnp.arange(block)
+    return jnp.stack(jnp.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+
+
+def slot_voxels(p: CarvePlan, slot_cell):
+    """(S,) flat cell indices -> (S, block^3, 3) int32 voxel indices."""
+    cell = jnp.stack(jnp.unravel_index(slot_cell, p.cells_shape), -1)
+    return cell[:, None, :] * p.block + _local_offsets(p.block)[None]
+
+
+def voxel_centres(grid: Grid, voxel_index):
+    """(..., 3) integer voxel indices -> (..., 3) centres in metres."""
+    return jnp.asarray(grid.origin) + (voxel_index + 0.5) * grid.voxel_size
+
+
+def _carve_points(p: CarvePlan, silhouettes, points):
+    """(N, 3) metres -> (N,) bool: inside the silhouette of every camera."""
+    C, H, W = p.rig.n_cameras, p.rig.height, p.rig.width
+    uv, z = project(p.rig, points)
+    col = jnp.floor(uv[..., 0] + 0.5).astype(jnp.int32)
+    row = jnp.floor(uv[..., 1] + 0.5).astype(jnp.int32)
+    in_image = (z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    flat = jnp.where(in_image, row * W + col, 0) + (jnp.arange(C, dtype=jnp.int32) * (H * W))[:, None]
+    hit = silhouettes.reshape(-1).at[flat].get(mode="promise_in_bounds")
+    return jnp.all(jnp.where(in_image, hit, p.outside == "keep"), axis=0)
+
+
+def _touches_non_full(state):
+    """(ncx, ncy, ncz) cell states -> bool: a FULL cell with a non-FULL 6-neighbour."""
+    full = state == FULL
+    padded = jnp.pad(full, 1, constant_values=False)
+    inner = jnp.ones_like(full)
+    for axis in range(3):
+        for shift in (0, 2):
+            sl = [slice(1, -1)] * 3
+            sl[axis] = slice(shift, shift + full.shape[axis])
+            inner = inner & padded[tuple(sl)]
+    return full & ~inner
+
+
+def carve(p: CarvePlan, silhouettes) -> SparseHull:
+    """Visual hull of (C, H, W) bool silhouettes as a SparseHull. Pure; jit it."""
+    state = _classify_cells(p, silhouettes)
+    n_cells = state.size
+    is_partial = state == PARTIAL
+    is_boundary = _touches_non_full(state.reshape(p.cells_shape)).ravel()
+    partial_idx = jnp.nonzero(is_partial, size=p.max_partial, fill_value=n_cells)[0]
+    boundary_idx = jnp.nonzero(is_boundary, size=p.max_boundary, fill_value=n_cells)[0]
+    n_partial = jnp.sum(is_partial, dtype=jnp.int32)
+    n_boundary = jnp.sum(is_boundary, dtype=jnp.int32)
+
+    b3 = p.block ** 3
+    vox = slot_voxels(p, jnp.minimum(partial_idx, n_cells - 1))
+    occ = _carve_points(p, silhouettes, voxel_centres(p.grid, vox.reshape(-1, 3)))
+    occ = occ.reshape(-1, b3) & (partial_idx < n_cells)[:, None]
+    full_occ = jnp.broadcast_to((boundary_idx < n_cells)[:, None], (p.max_boundary, b3))
+    b = p.block
+    return SparseHull(
+        cell_state=state.reshape(p.cells_shape),
+        slot_cell=jnp.concatenate([partial_idx, boundary_idx]).astype(jnp.int32),
+        slot_occupancy=jnp.concatenate([occ, full_occ]).reshape(-1, b, b, b),
+        n_partial=n_partial,
+        n_boundary=n_boundary,
+        overflow=(n_partial > p.max_partial) | (n_boundary > p.max_boundary),
+    )
+
+
+def to_dense(p: CarvePlan, hull: SparseHull):
+    """SparseHull -> bool array of the grid's shape."""
+    b = p.block
+    ncx, ncy, ncz = p.cells_shape
+    cells = jnp.broadcast_to((hull.cell_state == FULL).reshape(-1, 1, 1, 1),
+                             (ncx * ncy * ncz, b, b, b))
+    cells = cells.at[hull.slot_cell[: p.max_partial]].set(
+        hull.slot_occupancy[: p.max_partial], mode="drop")
+    cells = cells.reshape(ncx, ncy, ncz, b, b, b).transpose(0, 3, 1, 4, 2, 5)
+    return cells.reshape(p.grid.shape)
+
+
+def surface(p: CarvePlan, hull: SparseHull):
+    """(S, b, b, b) bool: occupied voxels of the listed cells with an empty 6-neighbour.
+
+    Every surface voxel of the hull lies in a listed cell (a partial cell, or a
+    full cell next to a non-full one); voxels beyond the grid count as empty.
+    """
+    b, S = p.block, hull.slot_cell.shape[0]
+    n_cells = hull.cell_state.size
+    slot_of_cell = jnp.full(n_cells + 1, -1, jnp.int32).at[hull.slot_cell].set(
+        jnp.arange(S, dtype=jnp.int32), mode="drop")
+    cell = jnp.stack(jnp.unravel_index(jnp.minimum(hull.slot_cell, n_cells - 1),
+                                       p.cells_shape), -1)
+    state = jnp.pad(hull.cell_state, 1, constant_values=EMPTY)
+    occ = hull.slot_occupancy
+    padded = jnp.pad(occ, ((0, 0), (1, 1), (1, 1), (1, 1)))
+    for axis in range(3):
+        for step in (-1, 1):
+            nb = cell.at[:, axis].add(step)
+            inside = jnp.all((nb >= 0) & (nb < jnp.asarray(p.cells_shape)), axis=1)
+            flat = jnp.where(inside, jnp.ravel_multi_index(
+                tuple(jnp.clip(nb, 0, jnp.asarray(p.cells_shape) - 1).T),
+                p.cells_shape, mode="clip"), n_cells)
+            slot = slot_of_cell[flat]
+            nb_state = state[tuple((nb + 1).T)]
+            face = 0 if step == 1 else b - 1  # the neighbour's face that touches us
+            nb_face = jnp.take(occ[jnp.maximum(slot, 0)], face, axis=axis + 1)
+            nb_face = jnp.where((slot >= 0)[:, None, None], nb_face,
+                                (nb_state == FULL)[:, None, None])
+            dest = [slice(None), slice(1, -1), slice(1, -1), slice(1, -1)]
+            dest[axis + 1] = 0 if step == -1 else b + 1
+            padded = padded.at[tuple(dest)].set(nb_face)
+    interior = jnp.ones_like(occ)
+    for axis in range(3):
+        for shift in (0, 2):
+            sl = [slice(None), slice(1, -1), slice(1, -1), slice(1, -1)]
+            sl[axis + 1] = slice(shift, shift + b)
+            interior = interior & padded[tuple(sl)]
+    return occ & ~interior
+
+
+def occupied_median_xy(p: CarvePlan, hull: SparseHull):
+    """(2,) metres: the median x and y of the occupied voxels (voxel centres).
+
+    Returns the grid's centre for an empty hull.
+    """
+    b = p.block
+    full = (hull.cell_state == FULL).astype(jnp.int32)
+    partial = hull.slot_occupancy[: p.max_partial]
+    cell = jnp.stack(jnp.unravel_index(
+        jnp.minimum(hull.slot_cell[: p.max_partial], hull.cell_state.size - 1),
+        p.cells_shape), -1)
+    valid = hull.slot_cell[: p.max_partial] < hull.cell_state.size
+    medians = []
+    for axis in range(2):
+        other = tuple(a for a in range(3) if a != axis)
+        per_cell = jnp.repeat(full.sum(axis=other) * b * b, b)          # (n_axis,)
+        part = jnp.where(valid[:, None], partial.sum(axis=tuple(a + 1 for a in other)), 0)
+        index = cell[:, axis:axis + 1] * b + jnp.arange(b)[None]
+        counts = per_cell.at[index.ravel()].add(part.ravel().astype(jnp.int32))
+        cum = jnp.cumsum(counts)
+        total = cum[-1]
+        median_index = jnp.where(total > 0, jnp.argmax(2 * cum >= total),
+                                 p.grid.shape[axis] // 2)
+        medians.append(p.grid.origin[axis] + (median_index + 0.5) * p.grid.voxel_size)
+    return jnp.stack(medians)
+
+
+def check_silhouettes(rig: Rig, silhouettes) -> np.ndarray:
+    """Validate (C, H, W) boolean silhouettes for `rig`; returns them as a numpy array."""
+    sil = np.asarray(silhouettes)
+    if sil.dtype != np.bool_:
+        raise TypeError(f"silhouettes must be a bool array, got dtype {sil.dtype} "
+                        "(threshold masks first, e.g. `mask > 0`)")
+    expected = (rig.n_cameras, rig.height, rig.width)
+    if sil.ndim != 3 or sil.shape[0] != rig.n_cameras:
+        raise ValueError(f"silhouettes have shape {sil.shape}; this rig has "
+                         f"{rig.n_cameras} cameras and needs {expected}")
+    if sil.shape != expected:
+        raise ValueError(f"silhouettes have shape {sil.shape}; this rig's images are "
+                         f"{rig.width}x{rig.height}, so it needs {expected}")
+    return sil
+
+
+_carve_jit = eqx.filter_jit(carve)
+_dense_jit = eqx.filter_jit(to_dense)
+
+
+def visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve",
+                block: int = 4, max_partial: int = 8192, max_boundary: int = 4096):
+    """Visual hull of (C, H, W) bool silhouettes -> bool array of `grid.shape`.
+
+    A convenience around `plan` + `carve` + `to_dense`; build the plan once and
+    call `carve` yourself when the rig and grid stay fixed. Raises ValueError for
+    bad input, RuntimeError when a fixed cell list overflows.
+    """
+    sil = check_silhouettes(rig, silhouettes)
+    p = plan(rig, grid, block=block, max_partial=max_partial,
+             max_boundary=max_boundary, outside=outside)
+    hull = _carve_jit(p, jnp.asarray(sil))
+    check_overflow(p, hull)
+    return np.asarray(_dense_jit(p, hull))
+
+
+def check_overflow(p: CarvePlan, hull: SparseHull) -> None:
+    """Raise RuntimeError if the hull's fixed cell lists overflowed."""
+    if bool(hull.overflow):
+        raise RuntimeError(
+            f"carving needed {int(hull.n_partial)} partial cells (max_partial="
+            f"{p.max_partial}) and {int(hull.n_boundary)} boundary cells (max_boundary="
+            f"{p.max_boundary}); raise the limits in carve.plan")
+
+
+def dense_visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve"):
+    """Reference carving of every voxel centre (slow, for tests): bool array of grid.shape."""
+    sil = check_silhouettes(rig, silhouettes)
+    p = CarvePlan(rig, None, grid, 1, 0, 0, outside)
+    centres = jnp.asarray(grid.centres().reshape(-1, 3), jnp.float32)
+    occ = jax.jit(lambda s, c: _carve_points(p, s, c))(jnp.asarray(sil), centres)
+    return np.asarray(occ).reshape(grid.shape)
