@@ -1,0 +1,1 @@
+"""The synthetic capture studio: mocap, skeleton, body, clothing, rendering, sequences."""
