@@ -1,0 +1,133 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from jaxvh import gpdm
+
+
+@pytest.fixture
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def noisy_circle(N=100, D=30, seed=0):
+    """Two loops of a noisy 2-D circle pushed through a random smooth map into D dims."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 4 * np.pi, N)
+    Z = np.stack([np.cos(t), np.sin(t)], 1) + 0.02 * rng.normal(size=(N, 2))
+    A, B = rng.normal(size=(2, D)), rng.normal(size=(2, D))
+    return np.tanh(Z @ A) + 0.5 * np.sin(Z @ B) + 0.01 * rng.normal(size=(N, D))
+
+
+def _np_objective(p, V_seqs, balanced):
+    """Wang et al.'s negative log posterior from dense numpy matrices."""
+    V = np.concatenate(V_seqs)
+    V = V - V.mean(0)
+    X = np.asarray(p.X)
+    N, D = V.shape
+    d = X.shape[1]
+
+    def rbf(A, B, var, ils):
+        return var * np.exp(-0.5 * ((((A[:, None] - B[None]) * ils) ** 2).sum(-1)))
+
+    kv, kx = p.kernel_v, p.kernel_x
+    Kv = (rbf(X, X, np.exp(kv.k1.log_variance), np.exp(kv.k1.log_inv_lengthscale))
+          + (np.exp(kv.k2.log_variance) + 1e-6) * np.eye(N))
+    w = np.exp(np.asarray(p.log_w))
+    nl_v = (0.5 * D * np.linalg.slogdet(Kv)[1]
+            + 0.5 * np.trace(np.linalg.solve(Kv, (V * w) @ (V * w).T)) - N * np.log(w).sum() + 0.5 * N * D * np.log(2 * np.pi))
+    starts = np.cumsum([0] + [len(s) for s in V_seqs])
+    prev = np.concatenate([np.arange(a, b - 1) for a, b in zip(starts[:-1], starts[1:])])
+    Xi, Xo = X[prev], X[prev + 1]
+    lin, rx, wx = kx.k1.k1, kx.k1.k2, kx.k2
+    Kx = (np.exp(lin.log_variance) * Xi @ Xi.T
+          + rbf(Xi, Xi, np.exp(rx.log_variance), np.exp(rx.log_inv_lengthscale))
+          + (np.exp(wx.log_variance) + 1e-6) * np.eye(len(Xi)))
+    nl_x = (0.5 * d * np.linalg.slogdet(Kx)[1] + 0.5 * np.trace(np.linalg.solve(Kx, Xo @ Xo.T))
+            + 0.5 * len(Xi) * d * np.log(2 * np.pi) + 0.5 * (X[starts[:-1]] ** 2).sum())
+    beta = [np.exp(2 * kv.k1.log_inv_lengthscale), 1 / np.exp(kv.k2.log_variance)]
+    alpha = [np.exp(rx.log_variance), np.exp(2 * rx.log_inv_lengthscale), np.exp(lin.log_variance),
+             1 / np.exp(wx.log_variance)]
+    prior = np.log(beta).sum() + np.log(alpha).sum() + (w**2).sum() / (2 * gpdm.W_PRIOR_SCALE**2)
+    lam = D / d if balanced else 1.0
+    return nl_v + lam * nl_x + prior
+
+
+def _two_sequences():
+    V = noisy_circle(N=16, D=5)
+    return [V[:9], V[9:]]
+
+
+@pytest.mark.parametrize("balanced", [False, True])
+def test_gpdm_objective_matches_dense_numpy(x64, balanced):
+    seqs = _two_sequences()
+    data = gpdm.prepare(seqs)
+    p = gpdm.init_params(data, 2)
+    p = jax.tree.map(lambda a: a + 0.1, p)  # off the initial values
+    got = gpdm.objective(p, data, balanced)
+    np.testing.assert_allclose(got, _np_objective(p, seqs, balanced), rtol=1e-10)
+
+
+def test_gpdm_grad_matches_finite_differences(x64):
+    data = gpdm.prepare(_two_sequences())
+    p = gpdm.init_params(data, 2)
+    check_grads(lambda q: gpdm.objective(q, data, True), (p,), order=1, modes=["rev"], eps=1e-5)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    V = noisy_circle()
+    model, info = gpdm.fit(V, d=2, max_steps=150, progress=False)
+    return V, model, info
+
+
+def test_gpdm_fit_decreases_objective(fitted):
+    _, model, info = fitted
+    assert info.objective < info.initial_objective - 1000
+    assert info.steps <= 150 and info.accepted_steps > 50 and np.isfinite(info.grad_norm)
+    assert model.X.dtype == jnp.float32  # returned in the caller's default dtype
+
+
+def test_gpdm_mu_V_reconstructs_training_descriptors(fitted):
+    V, model, _ = fitted
+    Vr = jax.jit(jax.vmap(lambda x: gpdm.mu_V(model, x)))(model.X)
+    assert np.linalg.norm(Vr - V) / np.linalg.norm(V - V.mean(0)) < 0.05
+
+
+def test_gpdm_sigma2_V_small_on_training_large_far(fitted):
+    _, model, _ = fitted
+    s2 = jax.vmap(lambda x: gpdm.sigma2_V(model, x))
+    assert float(s2(model.X).max()) < 0.01
+    far = model.X[:5] + 20.0 * jnp.abs(model.X).max()
+    assert float(s2(far).min()) > 0.9
+
+
+def test_gpdm_mu_X_steps_to_next_point(fitted):
+    _, model, _ = fitted
+    nxt = jax.vmap(lambda x: gpdm.mu_X(model, x))(model.X[:-1])
+    err = jnp.linalg.norm(nxt - model.X[1:], axis=1).mean()
+    step = jnp.linalg.norm(model.X[1:] - model.X[:-1], axis=1).mean()
+    assert float(err) < 0.5 * float(step)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(10), "shape"),
+    ([np.zeros((5, 3)), np.zeros((5, 4))], "D = 4"),
+    (np.full((5, 3), np.nan), "non-finite"),
+])
+def test_gpdm_fit_rejects_bad_input(bad, match):
+    with pytest.raises(ValueError, match=match):
+        gpdm.fit(bad, d=2, progress=False)
+
+
+def test_gpdm_fit_rejects_latent_dimension():
+    with pytest.raises(ValueError, match="latent dimension"):
+        gpdm.fit(noisy_circle(N=10, D=3), d=5, progress=False)
+
+
+def test_gpdm_fit_raises_when_objective_does_not_decrease():
+    with pytest.raises(gpdm.GPDMFitError, match="did not decrease"):
+        gpdm.fit(noisy_circle(N=20, D=4), d=2, max_steps=0, progress=False)
