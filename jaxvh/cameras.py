@@ -109,7 +109,7 @@ def project_camera(K, R, t, dist, points, distorted: bool = True):
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]  # K[0, 1]: skew, which OpenCV leaves 0
     v = K[1, 1] * yd + K[1, 2]
     return jnp.stack([u, v], axis=-1), z
 

@@ -130,20 +130,20 @@ def _cell_boxes(grid: Grid, block: int) -> np.ndarray:
     return base + offs[None]
 
 
-def check_grid_seen(rig: Rig, grid: Grid) -> None:
-    """Raise ValueError if some camera does not see the grid at all."""
-    uv, z = project(rig, grid.corners())
-    uv, z = np.asarray(uv), np.asarray(z)
-    for c in range(rig.n_cameras):
-        front = z[c] > 0
-        if not front.any():
-            raise ValueError(f"camera {c} does not see the voxel grid: the grid is "
-                             "behind it")
-        u, v = uv[c, front, 0], uv[c, front, 1]
-        if front.all() and (u.max() < -0.5 or u.min() > rig.width - 0.5
-                            or v.max() < -0.5 or v.min() > rig.height - 0.5):
-            raise ValueError(f"camera {c} does not see the voxel grid: it projects "
-                             f"outside the {rig.width}x{rig.height} image")
+def check_grid_seen(rig: Rig, grid: Grid, samples: int = 9) -> None:
+    """Raise ValueError if some camera sees no point of a samples^3 lattice over the grid."""
+    lo = np.asarray(grid.origin)
+    hi = lo + np.asarray(grid.shape) * grid.voxel_size
+    axes = [np.linspace(lo[a], hi[a], samples) for a in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    uv, z = (np.asarray(a) for a in project(rig, pts))
+    seen = ((z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] < rig.width - 0.5)
+            & (uv[..., 1] >= -0.5) & (uv[..., 1] < rig.height - 0.5))
+    for c in np.flatnonzero(~seen.any(axis=1)):
+        raise ValueError(f"camera {int(c)} does not see the voxel grid (origin "
+                         f"{grid.origin}, {grid.shape} voxels of {grid.voxel_size} m): "
+                         f"it lies behind the camera or outside its "
+                         f"{rig.width}x{rig.height} image")
 
 
 def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,

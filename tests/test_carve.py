@@ -1,0 +1,103 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import scenes
+from jaxvh import cameras, carve
+
+
+@pytest.mark.parametrize("shape", [scenes.SPHERE, scenes.BOX, scenes.TWO_SPHERES],
+                         ids=["sphere", "box", "two_spheres"])
+def test_hull_contains_analytic_shape_and_shrinks_with_cameras(shape, rig, grid):
+    sil = scenes.silhouettes(rig, shape)
+    centres = grid.centres()
+    depth = scenes.distance_inside(centres, shape)
+    hulls = {}
+    for n in (2, 4, 8):
+        idx = list(range(0, 8, 8 // n))
+        hulls[n] = carve.visual_hull(rig.subset(idx), grid, sil[idx])
+        # Up to the voxel: every voxel centre deeper than one voxel is kept.
+        assert hulls[n][depth > grid.voxel_size].all()
+    # Adding cameras only carves: the 8-camera hull lies inside the 4- and 2-camera ones.
+    assert not (hulls[8] & ~hulls[4]).any() and not (hulls[4] & ~hulls[2]).any()
+    vol = {n: h.sum() for n, h in hulls.items()}
+    assert vol[8] < vol[4] < vol[2]
+    true_vol = scenes.inside(centres, shape).sum()
+    assert true_vol <= vol[8] < 1.6 * true_vol
+
+
+@pytest.mark.parametrize("outside", ["carve", "keep"])
+@pytest.mark.parametrize("shape", [scenes.SPHERE, scenes.TWO_SPHERES], ids=["sphere", "two"])
+def test_coarse_to_fine_equals_dense_carving(shape, outside, rig, grid, rng):
+    # Distorted cameras and a grid that pokes out of the images exercise the margins.
+    dist = np.tile([[0.05, -0.02, 0.001, -0.001, 0.003]], (rig.n_cameras, 1))
+    rig = cameras.make_rig(np.asarray(rig.K), np.asarray(rig.R), np.asarray(rig.t), dist,
+                           width=rig.width, height=rig.height)
+    grid = carve.Grid((-0.96, -0.96, 0.0), 0.02, (96, 96, 96))
+    sil = scenes.silhouettes(rig, shape)
+    sil ^= rng.random(sil.shape) < 0.002        # salt-and-pepper noise, holes and specks
+    dense = carve.dense_visual_hull(rig, grid, sil, outside=outside)
+    fast = carve.visual_hull(rig, grid, sil, outside=outside)
+    assert dense.sum() > 1000
+    np.testing.assert_array_equal(fast, dense)
+
+
+def test_surface_and_median_match_dense_numpy(rig, grid):
+    sil = scenes.silhouettes(rig, scenes.TWO_SPHERES)
+    p = carve.plan(rig, grid)
+    hull = carve.carve(p, jnp.asarray(sil))
+    dense = np.asarray(carve.to_dense(p, hull))
+    surf = np.asarray(carve.surface(p, hull))
+    vox = np.asarray(carve.slot_voxels(p, hull.slot_cell)).reshape(-1, 3)
+    listed = np.zeros(grid.shape, bool)
+    keep = surf.reshape(-1)
+    listed[tuple(vox[keep].T)] = True
+    np.testing.assert_array_equal(listed, scenes.dense_surface(dense))
+    med = np.median(grid.centres()[dense][:, :2], axis=0)
+    np.testing.assert_allclose(np.asarray(carve.occupied_median_xy(p, hull)), med,
+                               atol=grid.voxel_size / 2 + 1e-6)
+
+
+def test_hull_touching_the_grid_border_has_surface_there(rig):
+    grid = carve.Grid((-0.2, -0.2, 0.6), 0.02, (20, 20, 20))   # inside the sphere
+    sil = scenes.silhouettes(rig, [("sphere", (0, 0, 0.8), 0.6)])
+    p = carve.plan(rig, grid)
+    hull = carve.carve(p, jnp.asarray(sil))
+    assert int(carve.surface(p, hull).sum()) == scenes.dense_surface(np.ones(grid.shape, bool)).sum()
+
+
+def test_empty_silhouettes_give_empty_hull(rig, grid):
+    sil = np.zeros((rig.n_cameras, rig.height, rig.width), bool)
+    assert not carve.visual_hull(rig, grid, sil).any()
+
+
+def test_overflow_is_reported_not_truncated(rig, grid):
+    sil = scenes.silhouettes(rig, scenes.SPHERE)
+    with pytest.raises(RuntimeError, match="max_partial"):
+        carve.visual_hull(rig, grid, sil, max_partial=16)
+
+
+def test_bad_silhouettes_are_rejected(rig, grid):
+    good = np.zeros((rig.n_cameras, rig.height, rig.width), bool)
+    with pytest.raises(TypeError, match="bool"):
+        carve.visual_hull(rig, grid, good.astype(np.uint8))
+    with pytest.raises(ValueError, match="8 cameras"):
+        carve.visual_hull(rig, grid, good[:4])
+    with pytest.raises(ValueError, match="320x240"):
+        carve.visual_hull(rig, grid, good[:, :100])
+
+
+def test_grid_no_camera_sees_is_rejected(rig):
+    far = carve.Grid((50.0, 50.0, 0.0), 0.02, (8, 8, 8))
+    with pytest.raises(ValueError, match="does not see the voxel grid"):
+        carve.plan(rig, far)
+    behind = carve.Grid((-0.1, -0.1, 10.0), 0.02, (8, 8, 8))
+    with pytest.raises(ValueError, match="does not see the voxel grid"):
+        carve.plan(rig, behind)
+
+
+def test_bad_grid_is_rejected():
+    with pytest.raises(ValueError, match="voxel_size"):
+        carve.Grid((0, 0, 0), -1.0, (4, 4, 4))
+    with pytest.raises(ValueError, match="block 4 must divide"):
+        carve.plan(cameras.studio_rig(2), carve.Grid((-0.5, -0.5, 0), 0.02, (50, 50, 50)))
