@@ -1,0 +1,166 @@
+"""The cylindrical volume descriptor of the paper's Section 4.
+
+A cylinder of height `height_factor * H` and radius `radius_factor * H` (H the
+subject's body height, metres) stands on the floor (z = `floor`) around the
+reference axis, the vertical line through the median (x, y) of the occupied
+voxels. It is cut into `n_height` x `n_azimuth` bins (height from the floor up;
+azimuth counter-clockwise from +x, seen from above). Per bin:
+
+- count: the number of surface voxels in the bin divided by the number of
+  surface voxels in the whole cylinder (the counts sum to 1; all zero if none);
+- radius: their mean distance from the axis divided by H (0 for an empty bin).
+
+The vector is `concat(count.ravel(), radius.ravel())`, each (n_height,
+n_azimuth) flattened height-major: index `h * n_azimuth + a` for counts and
+`n_height * n_azimuth + h * n_azimuth + a` for radii (5 x 16 x 2 = 160 values).
+Surface voxels outside the cylinder are left out, not clipped into it.
+
+Orientation: `theta` (radians) rotates the volume counter-clockwise about the
+axis before binning, so `theta = 2 pi / n_azimuth` moves bin a's content to bin
+a + 1 (a cyclic shift). With `soft=True` each voxel spreads over the two nearest
+bin centres in height and in azimuth (linear weights), which makes the
+descriptor piecewise-differentiable in voxel positions and theta; membership of
+the cylinder stays a hard cut.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxvh import carve
+
+
+class DescriptorConfig(NamedTuple):
+    """Bin layout; the defaults are the paper's (160-D)."""
+
+    n_height: int = 5
+    n_azimuth: int = 16
+    height_factor: float = 1.23
+    radius_factor: float = 0.6
+    floor: float = 0.0
+
+    @property
+    def n_bins(self) -> int:
+        return self.n_height * self.n_azimuth
+
+    @property
+    def dim(self) -> int:
+        return 2 * self.n_bins
+
+
+def _polar(points, axis_xy, body_height, config: DescriptorConfig):
+    """(M, 3) m -> height coordinate in bins, azimuth (rad), radius / H, inside mask."""
+    d = points[:, :2] - axis_xy
+    r = jnp.sqrt(jnp.sum(d * d, axis=1) + 1e-12)
+    top = config.height_factor * body_height
+    dz = points[:, 2] - config.floor
+    inside = (dz >= 0) & (dz < top) & (r < config.radius_factor * body_height)
+    return dz / top * config.n_height, jnp.arctan2(d[:, 1], d[:, 0]), r / body_height, inside
+
+
+def _normalise(count, radius_sum):
+    """Raw per-bin sums -> the descriptor vector (see the module docstring)."""
+    total = jnp.sum(count)
+    frac = jnp.where(total > 0, count / jnp.maximum(total, 1e-12), 0.0)
+    mean_r = jnp.where(count > 0, radius_sum / jnp.maximum(count, 1e-12), 0.0)
+    return jnp.concatenate([frac, mean_r])
+
+
+def descriptor(points, weights, axis_xy, body_height, theta=0.0, *,
+               config: DescriptorConfig = DescriptorConfig(), soft: bool = False):
+    """Descriptor of surface voxels: (M, 3) m, (M,) weights -> (2 * n_bins,).
+
+    weights: 1 for a surface voxel, 0 for a padding slot (any non-negative
+    weight works); axis_xy: (2,) m; body_height: () m; theta: () rad.
+    """
+    hc, phi, rn, inside = _polar(points, axis_xy, body_height, config)
+    w = jnp.where(inside, weights, 0).astype(hc.dtype)
+    nh, na = config.n_height, config.n_azimuth
+    ac = jnp.mod(phi + theta, 2 * jnp.pi) / (2 * jnp.pi) * na
+    if soft:
+        hu, au = hc - 0.5, ac - 0.5
+        h0, a0 = jnp.floor(hu), jnp.floor(au)
+        fh, fa = hu - h0, au - a0
+        pairs = [(h0, 1 - fh), (h0 + 1, fh)]
+        apairs = [(a0, 1 - fa), (a0 + 1, fa)]
+        count = jnp.zeros(nh * na, hc.dtype)
+        rsum = jnp.zeros(nh * na, hc.dtype)
+        for hi, wh in pairs:
+            for ai, wa in apairs:
+                b = (jnp.clip(hi, 0, nh - 1) * na + jnp.mod(ai, na)).astype(jnp.int32)
+                ww = w * wh * wa
+                count = count.at[b].add(ww)
+                rsum = rsum.at[b].add(ww * rn)
+        return _normalise(count, rsum)
+    b = (jnp.clip(jnp.floor(hc), 0, nh - 1) * na
+         + jnp.clip(jnp.floor(ac), 0, na - 1)).astype(jnp.int32)
+    count = jnp.zeros(nh * na, hc.dtype).at[b].add(w)
+    rsum = jnp.zeros(nh * na, hc.dtype).at[b].add(w * rn)
+    return _normalise(count, rsum)
+
+
+def descriptors(points, weights, axis_xy, body_height, thetas, *,
+                config: DescriptorConfig = DescriptorConfig(), soft: bool = False):
+    """Descriptors for a batch of orientations: (T,) rad -> (T, 2 * n_bins)."""
+    return jax.vmap(lambda th: descriptor(points, weights, axis_xy, body_height, th,
+                                          config=config, soft=soft))(thetas)
+
+
+def fine_histogram(points, weights, axis_xy, body_height, subdivisions: int, *,
+                   config: DescriptorConfig = DescriptorConfig()):
+    """Per-bin sums on azimuth sub-bins: -> count, radius sum, each (n_height, n_azimuth * s)."""
+    hc, phi, rn, inside = _polar(points, axis_xy, body_height, config)
+    w = jnp.where(inside, weights, 0).astype(hc.dtype)
+    nh, ns = config.n_height, config.n_azimuth * subdivisions
+    a = jnp.clip(jnp.floor(jnp.mod(phi, 2 * jnp.pi) / (2 * jnp.pi) * ns), 0, ns - 1)
+    b = (jnp.clip(jnp.floor(hc), 0, nh - 1) * ns + a).astype(jnp.int32)
+    count = jnp.zeros(nh * ns, hc.dtype).at[b].add(w).reshape(nh, ns)
+    rsum = jnp.zeros(nh * ns, hc.dtype).at[b].add(w * rn).reshape(nh, ns)
+    return count, rsum
+
+
+def shifted_descriptors(count, radius_sum, steps, *,
+                        config: DescriptorConfig = DescriptorConfig()):
+    """Descriptors at theta = steps * 2 pi / (n_azimuth * s) from a fine histogram.
+
+    count, radius_sum: (n_height, n_azimuth * s) from `fine_histogram`; steps: (T,)
+    int. Equals `descriptors` at those angles exactly (hard binning), at the cost
+    of one histogram for all T orientations instead of T. Returns (T, 2 * n_bins).
+    """
+    nh, na = config.n_height, config.n_azimuth
+    s = count.shape[1] // na
+
+    def at(k):
+        c = jnp.roll(count, k, axis=1).reshape(nh, na, s).sum(-1)
+        r = jnp.roll(radius_sum, k, axis=1).reshape(nh, na, s).sum(-1)
+        return _normalise(c.ravel(), r.ravel())
+
+    return jax.vmap(at)(steps)
+
+
+def surface_points(p: carve.CarvePlan, hull: carve.SparseHull):
+    """The hull's surface voxels as a fixed-size list: (M, 3) m centres, (M,) bool."""
+    centres = carve.voxel_centres(p.grid, carve.slot_voxels(p, hull.slot_cell))
+    return centres.reshape(-1, 3), carve.surface(p, hull).reshape(-1)
+
+
+def hull_descriptors(p: carve.CarvePlan, silhouettes, body_height, thetas, *,
+                     config: DescriptorConfig = DescriptorConfig(), soft: bool = False):
+    """Silhouettes -> visual hull -> descriptors at each theta: (T,) rad -> (T, 2 n_bins).
+
+    Also returns the SparseHull (its `overflow` flag says whether the fixed
+    cell lists sufficed) and the reference axis (2,) m. Pure; jit it.
+    """
+    hull = carve.carve(p, silhouettes)
+    axis = carve.occupied_median_xy(p, hull)
+    pts, w = surface_points(p, hull)
+    return descriptors(pts, w, axis, body_height, thetas, config=config, soft=soft), hull, axis
+
+
+def rotate_bins(desc, k: int, config: DescriptorConfig = DescriptorConfig()):
+    """Cyclic shift of a descriptor's azimuth bins by k bins (= rotation by k bins)."""
+    halves = desc.reshape(2, config.n_height, config.n_azimuth)
+    return jnp.roll(halves, k, axis=2).reshape(-1)
