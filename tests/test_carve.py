@@ -2,16 +2,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import scenes
-from jaxvh import cameras, carve
+from jaxvh import analytic, cameras, carve
 
 
-@pytest.mark.parametrize("shape", [scenes.SPHERE, scenes.BOX, scenes.TWO_SPHERES],
+@pytest.mark.parametrize("shape", [analytic.SPHERE, analytic.BOX, analytic.TWO_SPHERES],
                          ids=["sphere", "box", "two_spheres"])
 def test_hull_contains_analytic_shape_and_shrinks_with_cameras(shape, rig, grid):
-    sil = scenes.silhouettes(rig, shape)
+    sil = analytic.silhouettes(rig, shape)
     centres = grid.centres()
-    depth = scenes.distance_inside(centres, shape)
+    depth = analytic.distance_inside(centres, shape)
     hulls = {}
     for n in (2, 4, 8):
         idx = list(range(0, 8, 8 // n))
@@ -22,19 +21,19 @@ def test_hull_contains_analytic_shape_and_shrinks_with_cameras(shape, rig, grid)
     assert not (hulls[8] & ~hulls[4]).any() and not (hulls[4] & ~hulls[2]).any()
     vol = {n: h.sum() for n, h in hulls.items()}
     assert vol[8] < vol[4] < vol[2]
-    true_vol = scenes.inside(centres, shape).sum()
+    true_vol = analytic.inside(centres, shape).sum()
     assert true_vol <= vol[8] < 1.6 * true_vol
 
 
 @pytest.mark.parametrize("outside", ["carve", "keep"])
-@pytest.mark.parametrize("shape", [scenes.SPHERE, scenes.TWO_SPHERES], ids=["sphere", "two"])
+@pytest.mark.parametrize("shape", [analytic.SPHERE, analytic.TWO_SPHERES], ids=["sphere", "two"])
 def test_coarse_to_fine_equals_dense_carving(shape, outside, rig, grid, rng):
     # Distorted cameras and a grid that pokes out of the images exercise the margins.
     dist = np.tile([[0.05, -0.02, 0.001, -0.001, 0.003]], (rig.n_cameras, 1))
     rig = cameras.make_rig(np.asarray(rig.K), np.asarray(rig.R), np.asarray(rig.t), dist,
                            width=rig.width, height=rig.height)
     grid = carve.Grid((-0.96, -0.96, 0.0), 0.02, (96, 96, 96))
-    sil = scenes.silhouettes(rig, shape)
+    sil = analytic.silhouettes(rig, shape)
     sil ^= rng.random(sil.shape) < 0.002        # salt-and-pepper noise, holes and specks
     dense = carve.dense_visual_hull(rig, grid, sil, outside=outside)
     fast = carve.visual_hull(rig, grid, sil, outside=outside)
@@ -43,7 +42,7 @@ def test_coarse_to_fine_equals_dense_carving(shape, outside, rig, grid, rng):
 
 
 def test_surface_and_median_match_dense_numpy(rig, grid):
-    sil = scenes.silhouettes(rig, scenes.TWO_SPHERES)
+    sil = analytic.silhouettes(rig, analytic.TWO_SPHERES)
     p = carve.plan(rig, grid)
     hull = carve.carve(p, jnp.asarray(sil))
     dense = np.asarray(carve.to_dense(p, hull))
@@ -52,7 +51,7 @@ def test_surface_and_median_match_dense_numpy(rig, grid):
     listed = np.zeros(grid.shape, bool)
     keep = surf.reshape(-1)
     listed[tuple(vox[keep].T)] = True
-    np.testing.assert_array_equal(listed, scenes.dense_surface(dense))
+    np.testing.assert_array_equal(listed, analytic.dense_surface(dense))
     med = np.median(grid.centres()[dense][:, :2], axis=0)
     np.testing.assert_allclose(np.asarray(carve.occupied_median_xy(p, hull)), med,
                                atol=grid.voxel_size / 2 + 1e-6)
@@ -60,10 +59,10 @@ def test_surface_and_median_match_dense_numpy(rig, grid):
 
 def test_hull_touching_the_grid_border_has_surface_there(rig):
     grid = carve.Grid((-0.2, -0.2, 0.6), 0.02, (20, 20, 20))   # inside the sphere
-    sil = scenes.silhouettes(rig, [("sphere", (0, 0, 0.8), 0.6)])
+    sil = analytic.silhouettes(rig, [("sphere", (0, 0, 0.8), 0.6)])
     p = carve.plan(rig, grid)
     hull = carve.carve(p, jnp.asarray(sil))
-    assert int(carve.surface(p, hull).sum()) == scenes.dense_surface(np.ones(grid.shape, bool)).sum()
+    assert int(carve.surface(p, hull).sum()) == analytic.dense_surface(np.ones(grid.shape, bool)).sum()
 
 
 def test_empty_silhouettes_give_empty_hull(rig, grid):
@@ -72,7 +71,7 @@ def test_empty_silhouettes_give_empty_hull(rig, grid):
 
 
 def test_overflow_is_reported_not_truncated(rig, grid):
-    sil = scenes.silhouettes(rig, scenes.SPHERE)
+    sil = analytic.silhouettes(rig, analytic.SPHERE)
     with pytest.raises(RuntimeError, match="max_partial"):
         carve.visual_hull(rig, grid, sil, max_partial=16)
 

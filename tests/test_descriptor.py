@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-import scenes
-from jaxvh import carve, descriptor as D
+from jaxvh import analytic, carve, descriptor as D
 
 CFG = D.DescriptorConfig()
 H = 1.7
@@ -80,7 +79,7 @@ def test_hull_descriptor_of_cylinder_recovers_its_radius(rig, grid):
     # A vertical cylinder of radius 0.25 m, made of silhouettes of stacked spheres'
     # bounding prism: use a box-free analytic cylinder via dense rays.
     r0, cx, cy = 0.25, 0.05, -0.03
-    origin, dirs = scenes.pixel_rays(rig)
+    origin, dirs = analytic.pixel_rays(rig)
     o, d = origin[..., :2] - [cx, cy], dirs[..., :2]
     a = np.sum(d * d, -1)
     b = np.sum(o * d, -1)
