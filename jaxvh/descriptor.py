@@ -51,14 +51,29 @@ class DescriptorConfig(NamedTuple):
         return 2 * self.n_bins
 
 
+def fast_atan2(y, x):
+    """Elementwise atan2 (radians) to within 1e-5 rad by a polynomial.
+
+    XLA's CPU atan2 is not vectorised and dominated the descriptor's time.
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    a = jnp.minimum(ax, ay) / jnp.maximum(jnp.maximum(ax, ay), 1e-30)
+    s = a * a
+    # Abramowitz and Stegun 4.4.49 (error <= 1e-5 on [0, 1]).
+    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
+    r = jnp.where(ay > ax, jnp.pi / 2 - r, r)
+    r = jnp.where(x < 0, jnp.pi - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
 def _polar(points, axis_xy, body_height, config: DescriptorConfig):
     """(M, 3) m -> height coordinate in bins, azimuth (rad), radius / H, inside mask."""
-    d = points[:, :2] - axis_xy
-    r = jnp.sqrt(jnp.sum(d * d, axis=1) + 1e-12)
+    dx, dy = points[:, 0] - axis_xy[0], points[:, 1] - axis_xy[1]
+    r = jnp.sqrt(dx * dx + dy * dy + 1e-12)  # written out: XLA's CPU reduces tiny axes slowly
     top = config.height_factor * body_height
     dz = points[:, 2] - config.floor
     inside = (dz >= 0) & (dz < top) & (r < config.radius_factor * body_height)
-    return dz / top * config.n_height, jnp.arctan2(d[:, 1], d[:, 0]), r / body_height, inside
+    return dz / top * config.n_height, fast_atan2(dy, dx), r / body_height, inside
 
 
 def _normalise(count, radius_sum):
@@ -79,7 +94,7 @@ def descriptor(points, weights, axis_xy, body_height, theta=0.0, *,
     hc, phi, rn, inside = _polar(points, axis_xy, body_height, config)
     w = jnp.where(inside, weights, 0).astype(hc.dtype)
     nh, na = config.n_height, config.n_azimuth
-    ac = jnp.mod(phi + theta, 2 * jnp.pi) / (2 * jnp.pi) * na
+    ac = (phi + theta) * (na / (2 * jnp.pi))   # azimuth in bins, not yet wrapped
     if soft:
         hu, au = hc - 0.5, ac - 0.5
         h0, a0 = jnp.floor(hu), jnp.floor(au)
@@ -90,13 +105,13 @@ def descriptor(points, weights, axis_xy, body_height, theta=0.0, *,
         rsum = jnp.zeros(nh * na, hc.dtype)
         for hi, wh in pairs:
             for ai, wa in apairs:
-                b = (jnp.clip(hi, 0, nh - 1) * na + jnp.mod(ai, na)).astype(jnp.int32)
+                b = jnp.clip(hi, 0, nh - 1).astype(jnp.int32) * na + ai.astype(jnp.int32) % na
                 ww = w * wh * wa
                 count = count.at[b].add(ww)
                 rsum = rsum.at[b].add(ww * rn)
         return _normalise(count, rsum)
-    b = (jnp.clip(jnp.floor(hc), 0, nh - 1) * na
-         + jnp.clip(jnp.floor(ac), 0, na - 1)).astype(jnp.int32)
+    b = (jnp.clip(jnp.floor(hc), 0, nh - 1).astype(jnp.int32) * na
+         + jnp.floor(ac).astype(jnp.int32) % na)
     count = jnp.zeros(nh * na, hc.dtype).at[b].add(w)
     rsum = jnp.zeros(nh * na, hc.dtype).at[b].add(w * rn)
     return _normalise(count, rsum)
