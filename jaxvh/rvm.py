@@ -1,0 +1,311 @@
+"""Multivariate relevance vector regression (Thayananthan et al., ECCV 2006).
+
+Basis: an RBF exp(-|x - c_i|^2 / (2 l^2)) on every training input c_i plus a bias,
+Phi (N, B = N + 1). Weights W (B, M) with a Gaussian prior of precision alpha_i on
+row i, SHARED by all M outputs, so that the relevance vectors are shared. Outputs are
+standardised (mean 0, std 1 each) and share one noise precision beta there, so the
+noise variance of output m is std_m^2 / beta; this keeps the per-basis marginal
+likelihood in closed form (the multivariate version of Tipping & Faul's s_i, q_i:
+optimum alpha_i = s_i^2 / (mean_m q_im^2 - s_i)).
+
+Fitted by Tipping & Faul's fast marginal-likelihood method (AISTATS 2003): each
+iteration adds, re-estimates or deletes the one basis function that raises the
+marginal likelihood most, with rank-one updates of the posterior; every
+`noise_every` iterations beta is re-estimated and the posterior recomputed from a
+Cholesky factor. Pruning is a mask over the B basis functions and the posterior
+lives in a fixed number of slots (`capacity`), so every shape is static and the
+whole fit is one `lax.while_loop`. It stops when no action gains more than `tol`
+nats and beta has settled.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+__all__ = ["RVM", "FitInfo", "fit", "predict", "design_matrix"]
+
+
+class RVM(eqx.Module):
+    """A fitted RVM, compacted to its K relevance vectors.
+
+    centres (K, D) relevance vectors; weights (K + 1, M) posterior mean (last row:
+    bias, 0 if pruned); cov (K + 1, K + 1) posterior covariance of a weight column
+    (standardised units); alpha (K + 1,) prior precisions of those weights (inf for
+    a pruned bias); noise () noise variance 1 / beta (standardised);
+    lengthscale () RBF width; y_mean, y_scale (M,) output standardisation.
+    """
+
+    centres: jax.Array
+    weights: jax.Array
+    cov: jax.Array
+    alpha: jax.Array
+    noise: jax.Array
+    lengthscale: jax.Array
+    y_mean: jax.Array
+    y_scale: jax.Array
+
+    @property
+    def n_relevance(self) -> int:
+        return self.centres.shape[0]
+
+    def astype(self, dtype) -> RVM:
+        """The same model with every float leaf cast to `dtype`."""
+        return jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, self)
+
+
+class FitInfo(NamedTuple):
+    """iterations run; converged flag; log marginal likelihood gain of the last
+    candidate action (nats); relevance vectors kept (bias not counted); bias kept;
+    full: every slot was occupied at the end (raise `capacity` if so)."""
+
+    iterations: int
+    converged: bool
+    last_gain: float
+    relevance_vectors: int
+    bias: bool
+    full: bool
+
+
+def _features(x, centres, lengthscale):
+    """[RBF to each centre, 1]; (D,), (K, D) -> (K + 1,)."""
+    r2 = jnp.sum((x - centres) ** 2, axis=-1)
+    return jnp.append(jnp.exp(-0.5 * r2 / lengthscale**2), 1.0).astype(x.dtype)
+
+
+def design_matrix(X, centres, lengthscale):
+    """Phi with rows [RBF to each centre, 1]; (N, D), (K, D) -> (N, K + 1)."""
+    return jax.vmap(lambda x: _features(x, centres, lengthscale))(X)
+
+
+class _State(NamedTuple):
+    active: jax.Array     # (B,) bool
+    alpha: jax.Array      # (B,), meaningful where active
+    slots: jax.Array      # (C,) int: basis index held by each slot, B when free
+    beta: jax.Array       # ()
+    Sigma: jax.Array      # (C, C) posterior covariance, zero on free slots
+    mu: jax.Array         # (C, M) posterior mean, zero on free slots
+    S: jax.Array          # (B,) Tipping & Faul's S_i
+    Q: jax.Array          # (B, M) Q_im
+    it: jax.Array         # () iterations
+    gain: jax.Array       # () log-ML gain of the last basis action
+    dlogbeta: jax.Array   # () |change of log beta| at the last noise update
+
+
+class _Problem(NamedTuple):
+    """Gp (B + 1, B + 1) Phi^T Phi padded with a zero row and column (the index of a
+    free slot, B, gathers zeros); PTp (B + 1, M) Phi^T T padded; TT () sum T^2; N ()."""
+
+    Gp: jax.Array
+    PTp: jax.Array
+    TT: jax.Array
+    N: jax.Array
+
+
+def _recompute(pb, slots, alpha, beta):
+    """Posterior on the occupied slots and S, Q of every basis, from a Cholesky factor."""
+    B = pb.Gp.shape[0] - 1
+    used = slots < B
+    u = used.astype(pb.Gp.dtype)
+    uu = u[:, None] * u[None, :]
+    GA = pb.Gp[:B, slots]                               # (B, C)
+    H = (jnp.diag(jnp.where(used, jnp.append(alpha, 1.0)[slots], 1.0))
+         + beta * pb.Gp[slots][:, slots])
+    L = jnp.linalg.cholesky(H)
+    Sigma = jsl.cho_solve((L, True), jnp.eye(slots.shape[0], dtype=H.dtype)) * uu
+    mu = beta * Sigma @ pb.PTp[slots]
+    GS = GA @ Sigma
+    S = beta * jnp.diagonal(pb.Gp)[:B] - beta**2 * jnp.sum(GS * GA, axis=1)
+    Q = beta * pb.PTp[:B] - beta**2 * GS @ pb.PTp[slots]
+    return Sigma, mu, S, Q
+
+
+def _noise_update(pb, st):
+    """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then recompute."""
+    B, M = st.S.shape[0], st.Q.shape[1]
+    used = st.slots < B
+    resid = (pb.TT - 2 * jnp.sum(st.mu * pb.PTp[st.slots])
+             + jnp.sum(st.mu * (pb.Gp[st.slots][:, st.slots] @ st.mu)))
+    gamma = jnp.where(used, 1.0 - jnp.append(st.alpha, 1.0)[st.slots] * jnp.diagonal(st.Sigma), 0.0)
+    beta = M * jnp.maximum(pb.N - jnp.sum(gamma), 1.0) / jnp.maximum(resid, 1e-12 * pb.TT)
+    Sigma, mu, S, Q = _recompute(pb, st.slots, st.alpha, beta)
+    return st._replace(beta=beta, Sigma=Sigma, mu=mu, S=S, Q=Q, it=st.it + 1,
+                       dlogbeta=jnp.abs(jnp.log(beta / st.beta)))
+
+
+def _basis_update(pb, st, alpha_max):
+    """Add, re-estimate or delete the basis function with the largest log-ML gain."""
+    M = st.Q.shape[1]
+    act, alpha, S, Q = st.active, st.alpha, st.S, st.Q
+    denom = jnp.where(act, alpha - S, 1.0)
+    s = jnp.where(act, alpha * S / denom, S)
+    q = jnp.where(act[:, None], (alpha / denom)[:, None] * Q, Q)
+    q2 = jnp.sum(q**2, axis=1)
+    theta = q2 / M - s
+    relevant = theta > 0
+    new_alpha = jnp.where(relevant, s**2 / jnp.where(relevant, theta, 1.0), jnp.inf)
+    Q2 = jnp.sum(Q**2, axis=1)
+    # gains (Tipping & Faul eqs. 27-32, summed over outputs; halved: L has 1/2 in front)
+    delta = 1.0 / jnp.where(relevant, new_alpha, 1.0) - 1.0 / jnp.where(act, alpha, 1.0)
+    g_reest = 0.5 * (delta * Q2 / (delta * S + 1.0) - M * jnp.log1p(S * delta))
+    ratio = Q2 / (M * S)
+    g_add = 0.5 * M * (ratio - 1.0 - jnp.log(jnp.where(relevant, ratio, 1.0)))
+    safe_alpha = jnp.where(act, alpha, 1.0)
+    g_del = -0.5 * (q2 / (s + safe_alpha) - M * jnp.log1p(s / safe_alpha))
+    can_add = relevant & (new_alpha < alpha_max) & jnp.any(st.slots == S.shape[0])
+    gain = jnp.where(act & relevant, g_reest,
+                     jnp.where(act, jnp.where(jnp.sum(act) > 1, g_del, -jnp.inf),
+                               jnp.where(can_add, g_add, -jnp.inf)))
+    # a basis function (nearly) in the span of the active ones has S ~ 0: no candidate
+    gain = jnp.where(jnp.isfinite(gain) & (S > 1e-10 * jnp.max(S)), gain, -jnp.inf)
+    j = jnp.argmax(gain)
+    kind = jnp.where(act[j] & relevant[j], 0, jnp.where(act[j], 2, 1))  # 0 re-est, 1 add, 2 del
+    st = jax.lax.switch(kind, [_reestimate, _add, _delete], pb, st, j, new_alpha[j])
+    return st._replace(it=st.it + 1, gain=gain[j])
+
+
+def _downdate(pb, st, k, kappa):
+    """Sigma -= kappa Sigma_k Sigma_k^T and the matching mu, S, Q (T&F appendix)."""
+    B = st.S.shape[0]
+    Sk, mu_k = st.Sigma[:, k], st.mu[k]
+    v = st.beta * pb.Gp[:B, st.slots] @ Sk
+    return st._replace(Sigma=st.Sigma - kappa * jnp.outer(Sk, Sk),
+                       mu=st.mu - kappa * jnp.outer(Sk, mu_k),
+                       S=st.S + kappa * v**2, Q=st.Q + kappa * jnp.outer(v, mu_k))
+
+
+def _reestimate(pb, st, j, a_new):
+    k = jnp.argmax(st.slots == j)
+    kappa = 1.0 / (st.Sigma[k, k] + 1.0 / (a_new - st.alpha[j]))
+    return _downdate(pb, st, k, kappa)._replace(alpha=st.alpha.at[j].set(a_new))
+
+
+def _delete(pb, st, j, a_new):
+    B = st.S.shape[0]
+    k = jnp.argmax(st.slots == j)
+    st = _downdate(pb, st, k, 1.0 / st.Sigma[k, k])
+    keep = jnp.ones(st.slots.shape[0], st.Sigma.dtype).at[k].set(0.0)
+    return st._replace(active=st.active.at[j].set(False), slots=st.slots.at[k].set(B),
+                       Sigma=st.Sigma * keep[:, None] * keep[None, :], mu=st.mu * keep[:, None])
+
+
+def _add(pb, st, j, a_new):
+    B = st.S.shape[0]
+    k = jnp.argmax(st.slots == B)                 # first free slot
+    GA = pb.Gp[:B, st.slots]
+    s_jj = 1.0 / (a_new + st.S[j])
+    mu_j = s_jj * st.Q[j]
+    z = st.beta * st.Sigma @ GA[j]              # beta Sigma Phi_a^T phi_j (zero on free slots)
+    col = (-s_jj * z).at[k].set(s_jj)           # new column k of Sigma
+    Sigma = (st.Sigma + s_jj * jnp.outer(z, z)).at[:, k].set(col).at[k, :].set(col)
+    mu = (st.mu - jnp.outer(z, mu_j)).at[k].set(mu_j)
+    v = st.beta * (pb.Gp[:B, j] - GA @ z)
+    return st._replace(
+        active=st.active.at[j].set(True), alpha=st.alpha.at[j].set(a_new),
+        slots=st.slots.at[k].set(j), Sigma=Sigma, mu=mu,
+        S=st.S - s_jj * v**2, Q=st.Q - jnp.outer(v, mu_j))
+
+
+@eqx.filter_jit
+def _solve(Phi, T, capacity, max_iter, noise_every, tol, alpha_max):
+    N, M = T.shape
+    B = Phi.shape[1]
+    G = Phi.T @ Phi
+    PT = Phi.T @ T
+    pb = _Problem(jnp.pad(G, ((0, 1), (0, 1))), jnp.pad(PT, ((0, 1), (0, 0))), jnp.sum(T * T),
+                  jnp.asarray(N, T.dtype))
+    # start from the basis function best aligned with the targets (Tipping & Faul)
+    norms = jnp.diagonal(G)
+    j0 = jnp.argmax(jnp.sum(PT**2, axis=1) / norms)
+    beta = 1.0 / (0.1**2 * pb.TT / (N * M))     # noise std 0.1 of the (unit) output std
+    proj = jnp.sum(PT[j0] ** 2) / norms[j0]
+    alpha = jnp.ones(B, G.dtype).at[j0].set(
+        M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
+    active = jnp.zeros(B, bool).at[j0].set(True)
+    slots = jnp.full(capacity, B).at[0].set(j0)
+    Sigma, mu, S, Q = _recompute(pb, slots, alpha, beta)
+    inf = jnp.asarray(jnp.inf, G.dtype)
+    state = _State(active, alpha, slots, beta, Sigma, mu, S, Q, jnp.asarray(0), inf, inf)
+
+    def cond(st):
+        settled = (st.gain < tol) & (st.dlogbeta < 1e-6)
+        return (st.it < max_iter) & ~settled
+
+    def body(st):
+        return jax.lax.cond(st.it % noise_every == noise_every - 1,
+                            lambda s: _noise_update(pb, s),
+                            lambda s: _basis_update(pb, s, alpha_max), st)
+
+    state = jax.lax.while_loop(cond, body, state)
+    converged = ~cond(state._replace(it=jnp.asarray(0)))
+    # finish on a noise update + exact recompute, so the posterior is the closed form
+    return _noise_update(pb, state), converged
+
+
+def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter: int = 2000,
+        noise_every: int = 25, tol: float = 1e-6, alpha_max: float = 1e12) -> tuple[RVM, FitInfo]:
+    """Fit a multivariate RVM, X (N, D) -> Y (N, M) or (N,), in float64.
+
+    `lengthscale` of the RBF basis; default: the median pairwise distance of X over
+    sqrt(2). At most `capacity` basis functions are active at once (the posterior
+    lives in that many slots; FitInfo.full says when the cap was hit). Returns the
+    model (compacted to its relevance vectors, in the caller's default float dtype)
+    and a FitInfo.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    if Y.ndim == 1:
+        Y = Y[:, None]
+    if X.ndim != 2 or X.shape[0] < 2:
+        raise ValueError(f"RVM inputs X must have shape (N >= 2, D), got {X.shape}")
+    if Y.ndim != 2 or Y.shape[0] != X.shape[0]:
+        raise ValueError(f"RVM targets Y must have shape ({X.shape[0]}, M), got {Y.shape}")
+    for name, a in (("X", X), ("Y", Y)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"RVM {name} contains non-finite values")
+    if lengthscale is None:
+        d2 = np.sum((X[:, None] - X[None]) ** 2, -1)
+        lengthscale = float(np.sqrt(np.median(d2[np.triu_indices(len(X), 1)]) / 2))
+    if not (np.isfinite(lengthscale) and lengthscale > 0):
+        raise ValueError(f"RVM lengthscale must be finite and > 0, got {lengthscale}")
+    B = X.shape[0] + 1
+    capacity = min(int(capacity), B)
+    y_mean = Y.mean(0)
+    y_scale = np.where(Y.std(0) > 0, Y.std(0), 1.0)
+    out_dtype = jnp.zeros(()).dtype
+    with jax.enable_x64(True):
+        Xj = jnp.asarray(X)
+        Phi = design_matrix(Xj, Xj, jnp.asarray(lengthscale))
+        st, converged = _solve(Phi, jnp.asarray((Y - y_mean) / y_scale), capacity, max_iter,
+                               noise_every, tol, alpha_max)
+        slots = np.asarray(st.slots)
+        order = np.argsort(slots)
+        order = order[slots[order] < B]                 # occupied slots by basis index
+        basis = slots[order]
+        mu, cov = np.asarray(st.mu)[order], np.asarray(st.Sigma)[np.ix_(order, order)]
+        alpha = np.asarray(st.alpha)[basis]
+        has_bias = bool(basis.size and basis[-1] == B - 1)
+        if not has_bias:                                # keep a (zero) bias row
+            mu = np.vstack([mu, np.zeros((1, mu.shape[1]))])
+            cov = np.pad(cov, ((0, 1), (0, 1)))
+            alpha = np.append(alpha, np.inf)
+        idx = basis[:-1] if has_bias else basis
+        model = RVM(jnp.asarray(X[idx]), jnp.asarray(mu), jnp.asarray(cov), jnp.asarray(alpha),
+                    jnp.asarray(1.0 / st.beta), jnp.asarray(lengthscale), jnp.asarray(y_mean),
+                    jnp.asarray(y_scale))
+        info = FitInfo(int(st.it), bool(converged), float(st.gain), len(idx), has_bias,
+                       len(basis) == capacity)
+        return model.astype(out_dtype), info
+
+
+def predict(model: RVM, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Predictive mean and variance at one input; (D,) -> ((M,), (M,))."""
+    phi = _features(x, model.centres, model.lengthscale)
+    mean = model.y_mean + model.y_scale * (phi @ model.weights)
+    var = model.y_scale**2 * (model.noise + phi @ model.cov @ phi)
+    return mean, var
