@@ -80,7 +80,8 @@ def demo(
 
     steps.set_postfix_str("figures")
     figures.silhouettes(sil, out / "silhouettes.png")
-    figures.hull_vs_refined(grid, refined, hull_dense, out / "hull_vs_refined.png")
+    figures.hull_vs_refined(grid, refined, hull_dense, out / "hull_vs_refined.png",
+                            np.asarray(axis))
     figures.descriptor_bars(np.asarray(desc[0]), out / "descriptor.png")
     steps.update()
     steps.close()
