@@ -34,6 +34,8 @@ EMPTY, PARTIAL, FULL = 0, 1, 2
 RECT_MARGIN_PX = 1.0
 # Coarse tests count silhouette pixels in blocks of this many pixels squared.
 PIXEL_BLOCK = 4
+# A coarse cell is COARSE^3 cells.
+COARSE = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,8 +83,12 @@ def studio_grid(voxel_size: float = 0.01, size=(2.0, 2.0, 2.0)) -> Grid:
 class CarvePlan(eqx.Module):
     """Everything about a (rig, grid) pair that does not change between frames.
 
-    tests: per camera and coarse cell, where to read the block summed-area table
-    and the areas to compare with; the grid, block and list sizes are static.
+    tests: per camera and coarse cell (COARSE^3 cells), where to read the block
+    summed-area table and the counts that mean empty / full; cell_tests: the same
+    for every cell, grouped by coarse cell; children: (n_coarse_cells, COARSE^3)
+    flat cell index of each coarse cell's cells (n_cells where the grid ends);
+    axes: the voxel centre coordinates along x, y and z (float32, as
+    `Grid.centres`). The grid, block and list sizes are static.
     """
 
     rig: Rig
@@ -92,22 +98,34 @@ class CarvePlan(eqx.Module):
     max_partial: int = eqx.field(static=True)
     max_boundary: int = eqx.field(static=True)
     outside: str = eqx.field(static=True)
+    cell_tests: "_CellTests" = None
+    children: jax.Array = None
+    axes: tuple = None
+    max_coarse: int = eqx.field(static=True, default=0)
+    max_tests: int = eqx.field(static=True, default=0)
 
     @property
     def cells_shape(self) -> tuple[int, int, int]:
         return tuple(s // self.block for s in self.grid.shape)
 
+    @property
+    def coarse_shape(self) -> tuple[int, int, int]:
+        return tuple(-(-n // COARSE) for n in self.cells_shape)
+
 
 class SparseHull(NamedTuple):
     """A visual hull in coarse-to-fine form.
 
-    cell_state: (ncx, ncy, ncz) int8, EMPTY / PARTIAL / FULL per coarse cell.
+    cell_state: (ncx, ncy, ncz) int8, EMPTY / PARTIAL / FULL per cell.
     slot_cell: (S,) int32 flat cell index of each listed cell (n_cells if unused);
       the first max_partial slots hold partial cells, the rest full cells that
       touch a non-full cell (they may hold surface voxels).
     slot_occupancy: (S, b, b, b) bool voxel occupancy of each listed cell.
     n_partial, n_boundary: () int32 how many cells needed a slot.
-    overflow: () bool, True iff some cell needed a slot and got none.
+    overflow: () bool, True iff some list (cells, coarse cells, camera tests)
+      needed a slot and got none.
+    n_coarse, n_tests: () int32 how many coarse cells and (partial cell, camera)
+      voxel tests needed a slot.
     """
 
     cell_state: jax.Array
@@ -116,18 +134,24 @@ class SparseHull(NamedTuple):
     n_partial: jax.Array
     n_boundary: jax.Array
     overflow: jax.Array
+    n_coarse: jax.Array = None
+    n_tests: jax.Array = None
 
 
-def _cell_boxes(grid: Grid, block: int) -> np.ndarray:
-    """(n_cells, 8, 3) corners of the box spanned by each cell's voxel centres."""
+def _cell_boxes(grid: Grid, block: int, group: int = 1) -> np.ndarray:
+    """(n_groups, 8, 3) corners of the box spanned by the voxel centres of each
+    group of group^3 cells (a group is cut short where the grid ends)."""
     ncells = [s // block for s in grid.shape]
-    lo = [grid.origin[a] + (np.arange(ncells[a]) * block + 0.5) * grid.voxel_size
-          for a in range(3)]
-    span = (block - 1) * grid.voxel_size
-    lx, ly, lz = np.meshgrid(*lo, indexing="ij")
-    base = np.stack([lx, ly, lz], -1).reshape(-1, 1, 3)
-    offs = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * span
-    return base + offs[None]
+    lo, hi = [], []
+    for a in range(3):
+        first = np.arange(0, ncells[a], group)
+        last = np.minimum(first + group, ncells[a]) * block - 1
+        lo.append(grid.origin[a] + (first * block + 0.5) * grid.voxel_size)
+        hi.append(grid.origin[a] + (last + 0.5) * grid.voxel_size)
+    mesh = lambda ax: np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
+    lo, hi = mesh(lo), mesh(hi)
+    pick = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    return np.where(pick[None], hi[:, None], lo[:, None])
 
 
 def check_grid_seen(rig: Rig, grid: Grid, samples: int = 9) -> None:
@@ -146,23 +170,59 @@ def check_grid_seen(rig: Rig, grid: Grid, samples: int = 9) -> None:
                          f"{rig.width}x{rig.height} image")
 
 
-def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
-         max_boundary: int = 4096, outside: str = "carve") -> CarvePlan:
-    """Precompute the coarse cells' image rectangles for a static rig and grid.
+def _children(cells_shape) -> np.ndarray:
+    """(n_coarse_cells, COARSE^3) int32 flat cell indices (n_cells past the grid)."""
+    g = COARSE
+    ncc = [-(-n // g) for n in cells_shape]
+    idx = np.full([n * g for n in ncc], np.prod(cells_shape), np.int64)
+    idx[:cells_shape[0], :cells_shape[1], :cells_shape[2]] = np.arange(
+        np.prod(cells_shape)).reshape(cells_shape)
+    idx = idx.reshape(ncc[0], g, ncc[1], g, ncc[2], g).transpose(0, 2, 4, 1, 3, 5)
+    return idx.reshape(-1, g ** 3).astype(np.int32)
 
-    block: coarse cell edge in voxels (must divide every grid dimension);
+
+def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
+         max_boundary: int = 4096, outside: str = "carve", max_coarse: int | None = None,
+         max_tests: int | None = None) -> CarvePlan:
+    """Precompute the cells' image rectangles for a static rig and grid.
+
+    block: cell edge in voxels (must divide every grid dimension);
     max_partial / max_boundary: fixed list sizes for partial cells and for full
-    cells on the hull's boundary; outside: "carve" or "keep" (module docstring).
+    cells on the hull's boundary; max_coarse: list size for coarse cells
+    (COARSE^3 cells) that are partial or touch a non-full one (default
+    max_partial / 4); max_tests: list size for the (partial cell, camera) pairs
+    whose voxels are projected (default 3 * max_partial); outside: "carve" or
+    "keep" (module docstring).
     """
     if outside not in ("carve", "keep"):
         raise ValueError(f"outside must be 'carve' or 'keep', got {outside!r}")
     if block < 1 or any(s % block for s in grid.shape):
         raise ValueError(f"block {block} must divide the grid shape {grid.shape}")
     check_grid_seen(rig, grid)
-    boxes = jnp.asarray(_cell_boxes(grid, block), jnp.float32)
-    tests = jax.jit(lambda r, c: _cell_tests(_cell_rects(r, c), r.width, r.height))(
-        rig, boxes.reshape(-1, 3))
-    return CarvePlan(rig, tests, grid, block, max_partial, max_boundary, outside)
+    max_coarse = max(1, max_partial // 4) if max_coarse is None else max_coarse
+    max_tests = 3 * max_partial if max_tests is None else max_tests
+    cells_shape = tuple(s // block for s in grid.shape)
+    children = _children(cells_shape)
+    keep = outside == "keep"
+
+    @jax.jit
+    def tests_of(r, corners):
+        return _cell_tests(_cell_rects(r, corners), r.width, r.height, keep)
+
+    coarse = tests_of(rig, jnp.asarray(_cell_boxes(grid, block, COARSE).reshape(-1, 3),
+                                       jnp.float32))
+    fine = tests_of(rig, jnp.asarray(_cell_boxes(grid, block).reshape(-1, 3), jnp.float32))
+    # Per coarse cell, its cells' tests in one row: (n_coarse, COARSE^3, ...); cells
+    # past the grid get tests that are never empty and never full.
+    pad = lambda a, v: jnp.concatenate([a, jnp.full(a.shape[:-1] + (1,), v, a.dtype)], -1)
+    ch = jnp.asarray(children)
+    fine = _CellTests(jnp.moveaxis(pad(fine.corners, 0)[:, :, ch], (0, 1), (-1, -2)),
+                      jnp.moveaxis(pad(fine.empty_at, -1.0)[:, ch], 0, -1),
+                      jnp.moveaxis(pad(fine.full_at, 1.0)[:, ch], 0, -1))
+    axes = tuple(jnp.asarray(o + (np.arange(n) + 0.5) * grid.voxel_size, jnp.float32)
+                 for o, n in zip(grid.origin, grid.shape))
+    return CarvePlan(rig, coarse, grid, block, max_partial, max_boundary, outside,
+                     fine, ch, axes, max_coarse, max_tests)
 
 
 def _cell_rects(rig: Rig, corners):
@@ -193,28 +253,44 @@ def _block_table(silhouettes):
     silhouette pixel counts of PIXEL_BLOCK x PIXEL_BLOCK blocks (zero first row/col).
 
     Block counts are sums of strided slices (XLA's CPU reduces small inner axes
-    slowly); float32 keeps the table exact below 2^24 pixels.
+    slowly) and the prefix sums are sequential loops (faster there than cumsum);
+    float32 keeps the table exact below 2^24 pixels.
     """
     C, H, W = silhouettes.shape
     B = PIXEL_BLOCK
     hb, wb = -(-H // B), -(-W // B)
     s = jnp.pad(silhouettes, ((0, 0), (0, hb * B - H), (0, wb * B - W))).astype(jnp.uint8)
     counts = sum(s[:, i::B, j::B] for i in range(B) for j in range(B))
-    table = jnp.cumsum(jnp.cumsum(counts.astype(jnp.float32), axis=1), axis=2)
+    table = _prefix_sum(_prefix_sum(counts.astype(jnp.float32), 1), 2)
     return jnp.pad(table, ((0, 0), (1, 0), (1, 0)))
 
 
+def _prefix_sum(x, axis):
+    """Inclusive prefix sum along `axis` as a scan over that axis."""
+    def step(carry, row):
+        carry = carry + row
+        return carry, carry
+
+    xs = jnp.moveaxis(x, axis, 0)
+    _, out = jax.lax.scan(step, jnp.zeros(xs.shape[1:], x.dtype), xs)
+    return jnp.moveaxis(out, 0, axis)
+
+
 class _CellTests(NamedTuple):
-    """Per (camera, cell): flat indices of the 4 table corners (+ + - -), the pixel
-    area of the block rectangle, and the part of it outside the image."""
+    """Per (camera, cell): flat indices of the 4 table corners (+ + - -) and the
+    silhouette pixel counts of the block rectangle at or below which the cell is
+    empty in that camera, and at or above which it is full."""
 
-    corners: jax.Array        # (4, C, n_cells) int32
-    area: jax.Array           # (C, n_cells) float32
-    outside_area: jax.Array   # (C, n_cells) float32
+    corners: jax.Array   # (4, C, n_cells) int32
+    empty_at: jax.Array  # (C, n_cells) float32
+    full_at: jax.Array   # (C, n_cells) float32
 
 
-def _cell_tests(rects, width: int, height: int) -> _CellTests:
-    """(C, n_cells, 4) block ranges -> the gathers and areas of the coarse test."""
+def _cell_tests(rects, width: int, height: int, keep: bool) -> _CellTests:
+    """(C, n_cells, 4) block ranges -> the gathers and thresholds of the coarse test.
+
+    keep: pixels beyond the image count as silhouette (outside="keep").
+    """
     B = PIXEL_BLOCK
     hb, wb = -(-height // B), -(-width // B)
     c0, c1, r0, r1 = (rects[..., i] for i in range(4))
@@ -225,20 +301,36 @@ def _cell_tests(rects, width: int, height: int) -> _CellTests:
     area = ((c1 - c0 + 1) * B).astype(jnp.float32) * ((r1 - r0 + 1) * B)
     in_w = jnp.clip((c1 + 1) * B, 0, width) - jnp.clip(c0 * B, 0, width)
     in_h = jnp.clip((r1 + 1) * B, 0, height) - jnp.clip(r0 * B, 0, height)
+    in_area = in_w.astype(jnp.float32) * in_h
+    if keep:   # count + (area - in_area) == 0 / == area
+        empty_at = jnp.where(in_area == area, 0.0, -1.0)
+        full_at = in_area
+    else:
+        empty_at = jnp.zeros_like(area)
+        full_at = area
     return _CellTests(jnp.stack([at(rr1, cc1), at(rr0, cc0), at(rr0, cc1), at(rr1, cc0)]),
-                      area, area - in_w.astype(jnp.float32) * in_h)
+                      empty_at, full_at)
 
 
-def _classify_cells(p: CarvePlan, silhouettes):
-    """(n_cells,) int8 EMPTY / PARTIAL / FULL from the block summed-area tables."""
-    table = _block_table(silhouettes).reshape(-1)
-    g = table.at[p.tests.corners].get(mode="promise_in_bounds")
-    inside = g[0] + g[1] - g[2] - g[3]
-    if p.outside == "keep":  # pixels beyond the image count as silhouette
-        inside = inside + p.tests.outside_area
-    empty = jnp.any(inside == 0, axis=0)
-    full = jnp.all(inside == p.tests.area, axis=0)
-    return jnp.where(empty, EMPTY, jnp.where(full, FULL, PARTIAL)).astype(jnp.int8)
+def _compact(mask, size: int, fill: int):
+    """Like jnp.nonzero(mask, size=size, fill_value=fill) for a 1-D mask, and the
+    number of True entries; prefix sums as small matmuls (XLA's CPU cumsum is slow)."""
+    n = mask.shape[0]
+    L = 128
+    rows = -(-n // L)
+    x = jnp.pad(mask.astype(jnp.float32), (0, rows * L - n)).reshape(rows, L)
+    tri = jnp.triu(jnp.ones((L, L), jnp.float32))
+    within = x @ tri                              # exact: small integers in float32
+    totals = within[:, -1]
+    rows2 = -(-rows // L)
+    t2 = jnp.pad(totals, (0, rows2 * L - rows)).reshape(rows2, L) @ tri
+    off2 = jnp.cumsum(t2[:, -1]) - t2[:, -1]
+    row_end = (t2 + off2[:, None]).reshape(-1)[:rows]
+    csum = (within + (row_end - totals)[:, None]).reshape(-1)[:n].astype(jnp.int32)
+    pos = jnp.where(mask, csum - 1, size)
+    out = jnp.full(size, fill, jnp.int32).at[pos].set(
+        jnp.arange(n, dtype=jnp.int32), mode="drop", unique_indices=True)
+    return out, csum[-1] if n else jnp.int32(0)
 
 
 def _local_offsets(block: int) -> jax.Array:
@@ -270,6 +362,31 @@ def _carve_points(p: CarvePlan, silhouettes, points):
     return jnp.all(jnp.where(in_image, hit, p.outside == "keep"), axis=0)
 
 
+def _carve_tests(p: CarvePlan, silhouettes, cell, cam):
+    """(T,) flat cell indices and (T,) cameras -> (T, b^3) bool: each voxel of the
+    cell inside that camera's silhouette. The same arithmetic as `_carve_points`
+    (voxel for voxel equal to dense carving)."""
+    b, (C, H, W) = p.block, (p.rig.n_cameras, p.rig.height, p.rig.width)
+    ci = jnp.unravel_index(cell, p.cells_shape)
+    r = jnp.arange(b, dtype=jnp.int32)
+    xs, ys, zs = (ax.at[(c * b)[:, None] + r].get(mode="promise_in_bounds")
+                  for ax, c in zip(p.axes, ci))
+    T = cell.shape[0]
+    pts = jnp.stack([jnp.broadcast_to(xs[:, :, None, None], (T, b, b, b)),
+                     jnp.broadcast_to(ys[:, None, :, None], (T, b, b, b)),
+                     jnp.broadcast_to(zs[:, None, None, :], (T, b, b, b))], -1)
+    one = lambda K, R, t, d, x: project_camera(K, R, t, d, x, p.rig.distorted)
+    rig = p.rig
+    uv, z = jax.vmap(one)(rig.K[cam], rig.R[cam], rig.t[cam], rig.dist[cam],
+                          pts.reshape(T, b ** 3, 3))
+    col = jnp.floor(uv[..., 0] + 0.5).astype(jnp.int32)
+    row = jnp.floor(uv[..., 1] + 0.5).astype(jnp.int32)
+    in_image = (z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    flat = jnp.where(in_image, row * W + col, 0) + (cam * (H * W))[:, None]
+    hit = silhouettes.reshape(-1).at[flat].get(mode="promise_in_bounds")
+    return jnp.where(in_image, hit, p.outside == "keep")
+
+
 def _touches_non_full(state):
     """(ncx, ncy, ncz) cell states -> bool: a FULL cell with a non-FULL 6-neighbour."""
     full = state == FULL
@@ -283,30 +400,93 @@ def _touches_non_full(state):
     return full & ~inner
 
 
-def carve(p: CarvePlan, silhouettes) -> SparseHull:
-    """Visual hull of (C, H, W) bool silhouettes as a SparseHull. Pure; jit it."""
-    state = _classify_cells(p, silhouettes)
-    n_cells = state.size
-    is_partial = state == PARTIAL
-    is_boundary = _touches_non_full(state.reshape(p.cells_shape)).ravel()
-    partial_idx = jnp.nonzero(is_partial, size=p.max_partial, fill_value=n_cells)[0]
-    boundary_idx = jnp.nonzero(is_boundary, size=p.max_boundary, fill_value=n_cells)[0]
-    n_partial = jnp.sum(is_partial, dtype=jnp.int32)
-    n_boundary = jnp.sum(is_boundary, dtype=jnp.int32)
+def _classify(inside, t: _CellTests):
+    """Counts (C, ...) per camera -> per camera empty, full masks."""
+    return inside <= t.empty_at, inside >= t.full_at
 
+
+def carve(p: CarvePlan, silhouettes) -> SparseHull:
+    """Visual hull of (C, H, W) bool silhouettes as a SparseHull. Pure; jit it.
+
+    Three levels: coarse cells (COARSE^3 cells) are classified from the block
+    summed-area tables; the cells of the coarse cells that are partial or touch
+    a non-full one are classified the same way; the voxels of partial cells are
+    projected only into the cameras in which their cell is partial (in the other
+    cameras the cell is wholly inside the silhouette).
+    """
+    C = p.rig.n_cameras
+    n_cells = int(np.prod(p.cells_shape))
+    g3 = COARSE ** 3
+    table = _block_table(silhouettes).reshape(-1)
+    counts = lambda idx: table.at[idx].get(mode="promise_in_bounds")
+
+    # Coarse cells.
+    ct = p.tests
+    c = counts(ct.corners)
+    empty, full = _classify(c[0] + c[1] - c[2] - c[3], ct)
+    coarse = jnp.where(jnp.any(empty, 0), EMPTY,
+                       jnp.where(jnp.all(full, 0), FULL, PARTIAL)).astype(jnp.int8)
+    coarse = coarse.reshape(p.coarse_shape)
+    n_coarse_cells = coarse.size
+    need = ((coarse == PARTIAL) | _touches_non_full(coarse)).reshape(-1)
+    coarse_idx, n_coarse = _compact(need, p.max_coarse, n_coarse_cells)
+    listed = coarse_idx < n_coarse_cells
+    ci = jnp.minimum(coarse_idx, n_coarse_cells - 1)
+
+    # Their cells: (M, g3) states, per camera (M, g3, C) partial.
+    ft = p.cell_tests
+    c = counts(ft.corners[ci])                                     # (M, g3, C, 4)
+    fe, ff = _classify(c[..., 0] + c[..., 1] - c[..., 2] - c[..., 3],
+                       _CellTests(None, ft.empty_at[ci], ft.full_at[ci]))
+    parent_full = (coarse.reshape(-1)[ci] == FULL)[:, None]
+    sub = jnp.where(parent_full, FULL,
+                    jnp.where(jnp.any(fe, -1), EMPTY,
+                              jnp.where(jnp.all(ff, -1), FULL, PARTIAL))).astype(jnp.int8)
+    child = jnp.where(listed[:, None], p.children[ci], n_cells)       # (M, g3)
+    state = coarse
+    for axis in range(3):
+        state = jnp.repeat(state, COARSE, axis=axis)
+    state = state[tuple(slice(0, n) for n in p.cells_shape)].reshape(-1)
+    state = state.at[child.reshape(-1)].set(sub.reshape(-1), mode="drop")
+    state = state.reshape(p.cells_shape)
+
+    # Lists of partial and boundary cells, from the listed coarse cells' cells.
+    child = child.reshape(-1)
+    exists = child < n_cells
+    is_partial = (sub.reshape(-1) == PARTIAL) & exists
+    boundary = _touches_non_full(state).reshape(-1)
+    is_boundary = boundary.at[jnp.minimum(child, n_cells - 1)].get(
+        mode="promise_in_bounds") & exists
+    pos_p, n_partial = _compact(is_partial, p.max_partial, child.shape[0])
+    pos_b, n_boundary = _compact(is_boundary, p.max_boundary, child.shape[0])
+    take = lambda a, pos, fill: jnp.concatenate([a, jnp.full((1,) + a.shape[1:], fill, a.dtype)])[pos]
+    partial_idx = take(child, pos_p, n_cells)
+    boundary_idx = take(child, pos_b, n_cells)
+
+    # Voxel tests of (partial cell, camera) pairs where that camera is undecided.
+    cam_partial = (~fe & ~ff).reshape(-1, C)
+    pair_mask = take(cam_partial, pos_p, False).reshape(-1)
+    pairs, n_tests = _compact(pair_mask, p.max_tests, p.max_partial * C)
+    slot, cam = pairs // C, pairs % C
+    test_cell = partial_idx.at[jnp.minimum(slot, p.max_partial - 1)].get(
+        mode="promise_in_bounds")
+    hit = _carve_tests(p, silhouettes, jnp.minimum(test_cell, n_cells - 1), cam)
     b3 = p.block ** 3
-    vox = slot_voxels(p, jnp.minimum(partial_idx, n_cells - 1))
-    occ = _carve_points(p, silhouettes, voxel_centres(p.grid, vox.reshape(-1, 3)))
-    occ = occ.reshape(-1, b3) & (partial_idx < n_cells)[:, None]
+    occ = jnp.ones((p.max_partial, b3), jnp.uint8).at[slot].min(
+        hit.astype(jnp.uint8), mode="drop", indices_are_sorted=True)
+    occ = occ.astype(bool) & (partial_idx < n_cells)[:, None]
     full_occ = jnp.broadcast_to((boundary_idx < n_cells)[:, None], (p.max_boundary, b3))
     b = p.block
     return SparseHull(
-        cell_state=state.reshape(p.cells_shape),
+        cell_state=state,
         slot_cell=jnp.concatenate([partial_idx, boundary_idx]).astype(jnp.int32),
         slot_occupancy=jnp.concatenate([occ, full_occ]).reshape(-1, b, b, b),
         n_partial=n_partial,
         n_boundary=n_boundary,
-        overflow=(n_partial > p.max_partial) | (n_boundary > p.max_boundary),
+        overflow=((n_partial > p.max_partial) | (n_boundary > p.max_boundary)
+                  | (n_coarse > p.max_coarse) | (n_tests > p.max_tests)),
+        n_coarse=n_coarse,
+        n_tests=n_tests,
     )
 
 
@@ -426,12 +606,18 @@ def visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve",
 
 
 def check_overflow(p: CarvePlan, hull: SparseHull) -> None:
-    """Raise RuntimeError if the hull's fixed cell lists overflowed."""
+    """Raise RuntimeError if the hull's fixed lists overflowed."""
     if bool(hull.overflow):
+        extra = ""
+        if hull.n_coarse is not None:
+            extra = (f", {int(hull.n_coarse)} coarse cells (max_coarse={p.max_coarse})"
+                     f" and {int(hull.n_tests)} camera tests (max_tests={p.max_tests})")
+            if int(hull.n_coarse) > p.max_coarse:
+                extra += " (with the coarse list full, the other counts are lower bounds)"
         raise RuntimeError(
             f"carving needed {int(hull.n_partial)} partial cells (max_partial="
-            f"{p.max_partial}) and {int(hull.n_boundary)} boundary cells (max_boundary="
-            f"{p.max_boundary}); raise the limits in carve.plan")
+            f"{p.max_partial}), {int(hull.n_boundary)} boundary cells (max_boundary="
+            f"{p.max_boundary}){extra}; raise the limits in carve.plan")
 
 
 def dense_visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve"):
