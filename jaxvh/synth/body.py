@@ -16,7 +16,8 @@ legs (it is pulled towards the mean knee direction, with gravity) through a damp
 spring integrated over the sequence, so it lags and swings; the hem radius grows with
 the smoothed turning rate of the hips (flare). After the dynamics the radii are raised
 wherever needed so that the frustum always contains every part of the legs that lies
-between its end discs (the legs never poke through the cloth).
+between its end discs (the legs never poke through the cloth, up to a cap on the hem
+radius that only acrobatic clips reach, see `Skirt`).
 
 Every primitive is convex, which makes both the inside test (`inside`, `voxelise`) and
 the silhouette (the convex hull of the projected contour, see `render`) exact.
@@ -72,7 +73,10 @@ class Skirt(NamedTuple):
     frequency: Hz of the hem's pendulum-spring; damping: its damping ratio;
     leg_pull: 0..1, how much the hem is drawn towards the knees rather than hanging
     straight down; flare: m of extra hem radius per rad/s of hip turning;
-    flare_time: s, time constant smoothing the turning rate.
+    flare_time: s, time constant smoothing the turning rate;
+    max_hem_radius: m, a cap on the hem radius. It binds only in acrobatics that lift
+    a leg far out (spin, cartwheel, kick, ...), where a real skirt would ride up; there
+    the raised leg may pass through the cloth. Dance and walking never reach it.
     """
 
     waist_height: float = 0.10
@@ -84,6 +88,7 @@ class Skirt(NamedTuple):
     leg_pull: float = 0.8
     flare: float = 0.025
     flare_time: float = 0.25
+    max_hem_radius: float = 0.8
 
 
 # Reference-body tables (metres for the reference humanoid, in URDF-local y-up axes of
@@ -196,6 +201,8 @@ def skirt_frusta(skeleton: Skeleton, shape: BodyShape, skirt: Skirt, positions,
     r0 = np.full(T, skirt.waist_radius * size)
     r1 = skirt.hem_radius * size + skirt.flare * smooth
     r0, r1 = _contain_legs(P, waist, hems, r0, r1, size)
+    r1 = np.minimum(r1, skirt.max_hem_radius * size)
+    r0 = np.minimum(r0, r1)
     return np.concatenate([waist, hems, r0[:, None], r1[:, None]], 1)[:, None, :]
 
 
