@@ -2,6 +2,9 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from jaxvh import cameras, carve
 
@@ -109,3 +112,17 @@ def test_foreign_rig_file_is_rejected(tmp_path):
     (tmp_path / "x.json").write_text('{"hello": 1}')
     with pytest.raises(ValueError, match="not a jaxvh rig file"):
         cameras.load_json(tmp_path / "x.json")
+
+
+@settings(max_examples=25, deadline=None)
+@given(dist=hnp.arrays(np.float64, 5, elements=st.floats(-0.05, 0.05)),
+       seed=st.integers(0, 2 ** 31 - 1))
+def test_projection_matches_cv2_for_any_mild_distortion(dist, seed):
+    rng = np.random.default_rng(seed)
+    R, t = cameras.look_at(rng.uniform(2, 4, 3) * rng.choice([-1, 1], 3), [0, 0, 0.9])
+    K = np.array([[700.0, 0, 512], [0, 720.0, 384], [0, 0, 1]])
+    rig = cameras.make_rig(K[None], R[None], t[None], dist[None], width=1024, height=768)
+    pts = rng.uniform([-0.5, -0.5, 0.4], [0.5, 0.5, 1.4], (64, 3))
+    uv, _ = cameras.project(rig, pts)
+    ref, _ = cv2.projectPoints(pts, cv2.Rodrigues(R)[0], t, K, dist)
+    np.testing.assert_allclose(np.asarray(uv[0]), ref[:, 0], atol=1e-3)
