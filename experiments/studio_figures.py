@@ -20,13 +20,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from jaxvh import synth  # noqa: E402
-from jaxvh.cameras import FOUR_OF_EIGHT, project  # noqa: E402
-from jaxvh.carve import dense_visual_hull  # noqa: E402
-from jaxvh.synth import skeleton  # noqa: E402
+from jaxvh import synth
+from jaxvh.cameras import FOUR_OF_EIGHT, project
+from jaxvh.carve import dense_visual_hull
+from jaxvh.synth import skeleton
 
 MOTIONS = (("dance", "dance_a"), ("exercise", "jump"), ("walking", "walk"))
 BONES = [(j.parent, i) for i, j in enumerate(skeleton.JOINTS) if j.parent >= 0]
@@ -82,7 +82,7 @@ def figure_phantoms(seq, t, path):
     ref, h8, h4 = hulls(seq, t)
     g = seq.grid
     fig, axes = plt.subplots(2, 3, figsize=(12, 9))
-    k = int(round((1.0 - g.origin[2]) / g.voxel_size))            # slice at z = 1.0 m
+    k = round((1.0 - g.origin[2]) / g.voxel_size)            # slice at z = 1.0 m
     for col, (name, vol) in enumerate((("refined volume", ref), ("8-camera hull", h8),
                                        ("4-camera hull", h4))):
         ratio = vol.sum() / ref.sum()

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
+from jaxvh import synth
 from jaxvh.cameras import FOUR_OF_EIGHT
 from jaxvh.carve import dense_visual_hull
-from jaxvh import synth
 from jaxvh.synth import body, mocap, skeleton
 
 

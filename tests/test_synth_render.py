@@ -7,9 +7,9 @@ from jaxvh.synth import body, mocap, render, skeleton
 
 
 def _geometry(spheres=(), capsules=(), ellipsoids=(), boxes=(), frusta=()):
-    arr = lambda rows, w: np.asarray(rows, np.float64).reshape(1, -1, w)
-    return body.Geometry(arr(spheres, 4), arr(capsules, 7), arr(ellipsoids, 12),
-                         arr(boxes, 12), arr(frusta, 8))
+    rows = dict(zip(body.KINDS, (spheres, capsules, ellipsoids, boxes, frusta)))
+    return body.Geometry(*(np.asarray(rows[k], np.float64).reshape(1, -1, body.WIDTHS[k])
+                           for k in body.KINDS))
 
 
 def _conic(rig, c, centre, r):
@@ -61,7 +61,7 @@ def skirted_frame():
     pose = mocap.resample(mocap.load_clip("dance_a"), 12, phase=0.4)
     skel = skeleton.make_skeleton(1.65)
     P, R = map(np.asarray, skeleton.forward_kinematics(skel, pose))
-    P, R = P - P[:, :1] * np.array([1, 1, 0]), R   # centre the root over the origin
+    P = P - P[:, :1] * np.array([1, 1, 0])   # centre the root over the origin
     g = body.body_geometry(skel, body.BodyShape(), P, R)
     return g._replace(frusta=body.skirt_frusta(skel, body.BodyShape(), body.Skirt(), P, R))
 

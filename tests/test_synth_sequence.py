@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 
 from jaxvh import synth
-from jaxvh.synth import body
 
 
 @pytest.fixture(scope="module")

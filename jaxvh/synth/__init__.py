@@ -159,7 +159,7 @@ def generate(motion, clothing: str = "tight", n_cameras: int = 8, frames: int = 
     provenance = {"clip": clip.name, "clip_file": Path(clip.path).name, "loop": clip.loop,
                   "clothing": clothing, "n_cameras": int(n_cameras), "frames": int(frames),
                   "fps": mocap.FPS,
-                  "subject": subject if isinstance(subject, int) else "custom",
+                  "subject": "custom" if isinstance(subject, Subject) else int(subject),
                   "seed": int(seed), "jaxvh_version": jaxvh.__version__}
     return Sequence(packed, angles, root_p, root_R, joints, geometry, rig,
                     studio_grid(0.01, GRID_SIZE), subj, provenance)
@@ -169,8 +169,8 @@ def _play(clip: mocap.Clip, subj: Subject, clothing: str, frames: int):
     """Geometry, (T, 28) angles, (T, 3) root position, (T, 3, 3) root rotation and
     (T, J, 3) joints of `frames` frames: warm-up and half a cycle of padding are
     played around them for the skirt and the treadmill, then cut away."""
-    cycle = max(int(round(clip.duration * mocap.FPS / subj.speed)), 1)
-    before = int(round(WARMUP_S * mocap.FPS)) + cycle // 2
+    cycle = max(round(clip.duration * mocap.FPS / subj.speed), 1)
+    before = round(WARMUP_S * mocap.FPS) + cycle // 2
     after = cycle - 1 - cycle // 2
     times = (subj.phase * clip.duration
              + subj.speed * np.arange(-before, frames + after) / mocap.FPS)

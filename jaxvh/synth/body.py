@@ -31,7 +31,8 @@ import numpy as np
 
 from jaxvh.carve import Grid
 from jaxvh.synth import mocap
-from jaxvh.synth.skeleton import JOINT_INDEX as J, Skeleton
+from jaxvh.synth.skeleton import JOINT_INDEX as J
+from jaxvh.synth.skeleton import Skeleton
 
 KINDS = ("spheres", "capsules", "ellipsoids", "boxes", "frusta")
 WIDTHS = {"spheres": 4, "capsules": 7, "ellipsoids": 12, "boxes": 12, "frusta": 8}
@@ -52,7 +53,7 @@ class Geometry(NamedTuple):
     def n_frames(self) -> int:
         return self.spheres.shape[0]
 
-    def frame(self, t: int) -> "Geometry":
+    def frame(self, t: int) -> Geometry:
         """The primitives of frame t (a Geometry with T = 1)."""
         return Geometry(*(a[t:t + 1] for a in self))
 

@@ -202,7 +202,7 @@ def load_clip(name_or_path) -> Clip:
         root_pos, root_rot, rotations, hinges = _close_loop(
             times, root_pos, root_rot, rotations, hinges)
     stem = path.stem
-    name = stem[len("humanoid3d_"):] if stem.startswith("humanoid3d_") else stem
+    name = stem.removeprefix("humanoid3d_")
     return Clip(name, str(path), times, root_pos, root_rot, rotations, hinges, loop)
 
 
