@@ -107,6 +107,30 @@ def demo(
 
 
 @app.command()
+def synth(
+    motion: str = typer.Option("dance_a", help="a DeepMimic clip name (e.g. dance_a, walk, "
+                                              "jump) or the path of a clip file"),
+    clothing: str = typer.Option("loose", help="tight or loose (a skirt)"),
+    cameras: int = typer.Option(8, help="8, or 4 for the paper's 4-camera subset"),
+    frames: int = typer.Option(300, help="frames at 30 fps"),
+    subject: int = typer.Option(0, help="subject index (0 = the training subject)"),
+    seed: int = typer.Option(0, help="seed of the subjects' body, clothing and playback"),
+    out: Path = typer.Option(Path("sequence.npz"), help="output file (compressed .npz)"),
+) -> None:
+    """Render a studio sequence: silhouettes, refined volumes, joint angles, to one file."""
+    from jaxvh import synth as studio
+
+    if clothing not in ("tight", "loose"):
+        raise typer.BadParameter("--clothing must be tight or loose")
+    if cameras not in (4, 8):
+        raise typer.BadParameter("--cameras must be 8 or 4")
+    summary = studio.synth_command(motion, clothing, cameras, frames, subject, seed, out)
+    typer.echo(f"{summary['frames']} frames x {summary['cameras']} cameras of "
+               f"{summary['motion']} ({summary['clothing']}) in {summary['seconds']:.1f} s "
+               f"-> {summary['path']} ({summary['bytes'] / 1e6:.1f} MB)")
+
+
+@app.command()
 def version() -> None:
     """Print the jaxvh version."""
     from jaxvh import __version__
