@@ -68,3 +68,12 @@ def test_synth_command_writes_a_file(tmp_path):
     summary = synth.synth_command("jump", "tight", 8, 3, 1, 0, out, progress=False)
     assert out.is_file() and summary["bytes"] == out.stat().st_size
     assert synth.load(out).n_frames == 3
+
+
+def test_root_rotation_columns_are_forward_left_up(seq):
+    R = seq.root_rotation
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-5)
+    assert (R[:, 2, 2] > 0.8).all()                   # walking upright: up is +z
+    hips = seq.joints[:, 9] - seq.joints[:, 3]        # right hip -> left hip
+    assert (np.einsum("ti,ti->t", hips, R[:, :, 1]) > 0).all()

@@ -75,7 +75,8 @@ class Sequence(NamedTuple):
 
     packed_silhouettes: (T, C, H, ceil(W / 8)) uint8, np.packbits along the rows;
     joint_angles: (T, 28) degrees in the order of `joint_names`;
-    root_position: (T, 3) m and root_rotation: (T, 3, 3), z-up world (treadmilled);
+    root_position: (T, 3) m, z-up world (treadmilled); root_rotation: (T, 3, 3) the
+      pelvis' axes (columns: forward, left, up) in the world;
     joints: (T, J, 3) m world positions of the skeleton's joints (`skeleton.JOINTS`);
     geometry: the true body (and skirt) primitives of every frame;
     rig, grid: the cameras and the carving grid; subject: its parameters;
@@ -189,7 +190,7 @@ def _play(clip: mocap.Clip, subj: Subject, clothing: str, frames: int):
     keep = slice(before, before + frames)
     geometry = body.Geometry(*(a[keep] for a in geometry))
     angles = mocap.joint_angles(mocap.Pose(*(a[keep] for a in pose)))
-    root_R = np.einsum("ij,tjk->tik", mocap.Y_UP_TO_Z_UP, R[keep, 0])
+    root_R = R[keep, 0] @ mocap.Y_UP_TO_Z_UP.T        # body axes (z-up convention) -> world
     return geometry, angles, P[keep, 0], root_R, P[keep]
 
 

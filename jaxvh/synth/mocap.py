@@ -295,11 +295,3 @@ def joint_angles(pose: Pose) -> np.ndarray:
             s += 1
     return np.degrees(np.concatenate(cols, 1))
 
-
-def root_pose_z_up(pose: Pose):
-    """(T, 3) root positions m and (T, 3, 3) root rotation matrices, z-up world frame."""
-    eye = np.eye(3)
-    cols = np.stack([qrotate(pose.root_rot, np.broadcast_to(eye[i], pose.root_pos.shape))
-                     for i in range(3)], -1)                              # (T, 3, 3) y-up
-    A = Y_UP_TO_Z_UP
-    return pose.root_pos @ A.T, A @ cols @ A.T
