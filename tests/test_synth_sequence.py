@@ -77,3 +77,10 @@ def test_root_rotation_columns_are_forward_left_up(seq):
     assert (R[:, 2, 2] > 0.8).all()                   # walking upright: up is +z
     hips = seq.joints[:, 9] - seq.joints[:, 3]        # right hip -> left hip
     assert (np.einsum("ti,ti->t", hips, R[:, :, 1]) > 0).all()
+
+
+@pytest.mark.parametrize("name", synth.mocap.available())
+def test_every_shipped_clip_renders_in_a_skirt(name):
+    seq = synth.generate(name, "loose", 4, 2, subject=1, progress=False)
+    assert seq.packed_silhouettes.any(axis=(2, 3)).all()
+    assert seq.refined_volume(1).any()
