@@ -32,8 +32,14 @@ EMPTY, PARTIAL, FULL = 0, 1, 2
 # A voxel centre may project up to this many pixels outside its cell's corner
 # rectangle under lens distortion; the margin keeps the coarse test conservative.
 RECT_MARGIN_PX = 1.0
+# Without distortion a voxel centre projects inside its cell's corner rectangle
+# up to float32 rounding.
+RECT_MARGIN_PINHOLE_PX = 0.01
 # Coarse tests count silhouette pixels in blocks of this many pixels squared.
 PIXEL_BLOCK = 4
+# The per-voxel pixel table of a plan is kept up to this size (bytes at one per
+# voxel and camera).
+PIXEL_TABLE_MAX_BYTES = 1 << 28
 # A coarse cell is COARSE^3 cells.
 COARSE = 2
 
@@ -88,7 +94,9 @@ class CarvePlan(eqx.Module):
     for every cell, grouped by coarse cell; children: (n_coarse_cells, COARSE^3)
     flat cell index of each coarse cell's cells (n_cells where the grid ends);
     axes: the voxel centre coordinates along x, y and z (float32, as
-    `Grid.centres`). The grid, block and list sizes are static.
+    `Grid.centres`); pixels: the pixel of every voxel centre in every camera
+    (`_VoxelPixels`), or None to project voxels per frame. The grid, block and
+    list sizes are static.
     """
 
     rig: Rig
@@ -103,6 +111,7 @@ class CarvePlan(eqx.Module):
     axes: tuple = None
     max_coarse: int = eqx.field(static=True, default=0)
     max_tests: int = eqx.field(static=True, default=0)
+    pixels: "_VoxelPixels | None" = None
 
     @property
     def cells_shape(self) -> tuple[int, int, int]:
@@ -183,7 +192,7 @@ def _children(cells_shape) -> np.ndarray:
 
 def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
          max_boundary: int = 4096, outside: str = "carve", max_coarse: int | None = None,
-         max_tests: int | None = None) -> CarvePlan:
+         max_tests: int | None = None, pixel_table: bool | None = None) -> CarvePlan:
     """Precompute the cells' image rectangles for a static rig and grid.
 
     block: cell edge in voxels (must divide every grid dimension);
@@ -191,8 +200,10 @@ def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
     cells on the hull's boundary; max_coarse: list size for coarse cells
     (COARSE^3 cells) that are partial or touch a non-full one (default
     max_partial / 4); max_tests: list size for the (partial cell, camera) pairs
-    whose voxels are projected (default 3 * max_partial); outside: "carve" or
-    "keep" (module docstring).
+    whose voxels are looked up (default 3 * max_partial); outside: "carve" or
+    "keep" (module docstring); pixel_table: precompute the pixel of every voxel
+    in every camera (one or two bytes per voxel and camera; the default, unless
+    that exceeds PIXEL_TABLE_MAX_BYTES) instead of projecting voxels per frame.
     """
     if outside not in ("carve", "keep"):
         raise ValueError(f"outside must be 'carve' or 'keep', got {outside!r}")
@@ -221,23 +232,82 @@ def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
                       jnp.moveaxis(pad(fine.full_at, 1.0)[:, ch], 0, -1))
     axes = tuple(jnp.asarray(o + (np.arange(n) + 0.5) * grid.voxel_size, jnp.float32)
                  for o, n in zip(grid.origin, grid.shape))
+    if pixel_table is None:
+        pixel_table = grid.n_voxels * rig.n_cameras <= PIXEL_TABLE_MAX_BYTES
+    pixels = _voxel_pixels(rig, grid, block, axes) if pixel_table else None
     return CarvePlan(rig, coarse, grid, block, max_partial, max_boundary, outside,
-                     fine, ch, axes, max_coarse, max_tests)
+                     fine, ch, axes, max_coarse, max_tests, pixels)
+
+
+class _VoxelPixels(NamedTuple):
+    """Per (cell, camera): base, the flat pixel index (camera offset included) of
+    the top-left corner of the pixels its voxel centres fall on; per voxel: code,
+    (row - base row) << shift | (col - base col), or `outside` where the centre is
+    behind the camera or off the image. Computed with `_carve_points`' arithmetic."""
+
+    base: jax.Array   # (n_cells * C,) int32
+    code: jax.Array   # (n_cells * C, b^3) uint8 or uint16
+    shift: int
+    outside: int
+
+
+def _voxel_pixels(rig: Rig, grid: Grid, block: int, axes) -> _VoxelPixels | None:
+    """The pixel table of `CarvePlan.pixels`, or None where a cell's pixels span
+    more than 254 rows or columns (then voxels are projected per frame)."""
+    C, H, W = rig.n_cameras, rig.height, rig.width
+    cells_shape = tuple(s // block for s in grid.shape)
+    n_cells = int(np.prod(cells_shape))
+    loc = np.stack(np.meshgrid(*[np.arange(block)] * 3, indexing="ij"), -1).reshape(-1, 3)
+
+    @jax.jit
+    def chunk(r, cell):
+        ci = jnp.unravel_index(cell, cells_shape)
+        pts = jnp.stack([ax[(c * block)[:, None] + loc[:, a]]
+                         for a, (ax, c) in enumerate(zip(axes, ci))], -1).reshape(-1, 3)
+        uv, z = project(r, pts)                                  # as _carve_points
+        col = jnp.floor(uv[..., 0] + 0.5).astype(jnp.int32)
+        row = jnp.floor(uv[..., 1] + 0.5).astype(jnp.int32)
+        ok = (z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+        col, row, ok = (jnp.moveaxis(a.reshape(C, -1, block ** 3), 0, 1) for a in (col, row, ok))
+        big = jnp.int32(1 << 30)
+        c0 = jnp.min(jnp.where(ok, col, big), -1, keepdims=True)
+        r0 = jnp.min(jnp.where(ok, row, big), -1, keepdims=True)
+        dc, dr = jnp.where(ok, col - c0, 0), jnp.where(ok, row - r0, 0)
+        span = jnp.maximum(jnp.max(dc), jnp.max(dr))
+        base = jnp.where(jnp.any(ok, -1), r0[..., 0] * W + c0[..., 0], 0)
+        base = base + jnp.arange(C, dtype=jnp.int32) * (H * W)
+        return base, dr, dc, ok, span
+
+    step = max(1, (1 << 21) // (block ** 3 * C))
+    parts = [chunk(rig, jnp.arange(s, min(s + step, n_cells), dtype=jnp.int32))
+             for s in range(0, n_cells, step)]
+    span = max(int(pt[4]) for pt in parts)
+    if span > 254:
+        return None
+    shift, dtype = (4, np.uint8) if span <= 14 else (8, np.uint16)
+    outside = (1 << (2 * shift)) - 1
+    codes = [np.where(np.asarray(ok), (np.asarray(dr) << shift) | np.asarray(dc), outside)
+             .astype(dtype) for _, dr, dc, ok, _ in parts]
+    base = np.concatenate([np.asarray(pt[0]) for pt in parts]).reshape(-1)
+    code = np.concatenate(codes).reshape(n_cells * C, block ** 3)
+    return _VoxelPixels(jnp.asarray(base), jnp.asarray(code), shift, outside)
 
 
 def _cell_rects(rig: Rig, corners):
     """(n_cells * 8, 3) box corners -> (C, n_cells, 4) int32 block ranges.
 
-    Each cell's image rectangle (corners' bounding box plus RECT_MARGIN_PX) as
+    Each cell's image rectangle (corners' bounding box plus a margin) as
     inclusive ranges of PIXEL_BLOCK-sized pixel blocks (col0, col1, row0, row1).
     """
+
+    margin = RECT_MARGIN_PX if rig.distorted else RECT_MARGIN_PINHOLE_PX
 
     def one_camera(K, R, t, dist):
         uv, z = project_camera(K, R, t, dist, corners, rig.distorted)
         uv = uv.reshape(-1, 8, 2)
         behind = jnp.any(z.reshape(-1, 8) <= 1e-6, axis=1)
-        lo = jnp.floor((uv.min(axis=1) - RECT_MARGIN_PX + 0.5) / PIXEL_BLOCK)
-        hi = jnp.floor((uv.max(axis=1) + RECT_MARGIN_PX + 0.5) / PIXEL_BLOCK)
+        lo = jnp.floor((uv.min(axis=1) - margin + 0.5) / PIXEL_BLOCK)
+        hi = jnp.floor((uv.max(axis=1) + margin + 0.5) / PIXEL_BLOCK)
         # A cell partly behind the camera gets a rectangle larger than the image,
         # so that it is never classified as full or empty there.
         big = 1e6
@@ -364,21 +434,35 @@ def _carve_points(p: CarvePlan, silhouettes, points):
 
 def _carve_tests(p: CarvePlan, silhouettes, cell, cam):
     """(T,) flat cell indices and (T,) cameras -> (T, b^3) bool: each voxel of the
-    cell inside that camera's silhouette. The same arithmetic as `_carve_points`
-    (voxel for voxel equal to dense carving)."""
-    b, (C, H, W) = p.block, (p.rig.n_cameras, p.rig.height, p.rig.width)
+    cell inside that camera's silhouette, from the plan's pixel table if it has one."""
+    if p.pixels is None:
+        return _project_tests(p, silhouettes, cell, cam)
+    px = p.pixels
+    pair = cell * p.rig.n_cameras + cam
+    code = px.code.at[pair].get(mode="promise_in_bounds").astype(jnp.int32)
+    base = px.base.at[pair].get(mode="promise_in_bounds")
+    outside = code == px.outside
+    flat = base[:, None] + (code >> px.shift) * p.rig.width + (code & ((1 << px.shift) - 1))
+    hit = silhouettes.reshape(-1).at[jnp.where(outside, 0, flat)].get(mode="promise_in_bounds")
+    return jnp.where(outside, p.outside == "keep", hit)
+
+
+def _project_tests(p: CarvePlan, silhouettes, cell, cam):
+    """(T,) flat cell indices and (T,) cameras -> (T, b^3) bool: each voxel of the
+    cell inside that camera's silhouette.
+
+    The arithmetic is that of `_carve_points` on materialised voxel centres, so
+    that the result is bit for bit that of dense carving (XLA contracts
+    multiply-adds into FMAs, and would do so differently on broadcast operands).
+    """
+    b, (H, W) = p.block, (p.rig.height, p.rig.width)
     ci = jnp.unravel_index(cell, p.cells_shape)
-    r = jnp.arange(b, dtype=jnp.int32)
-    xs, ys, zs = (ax.at[(c * b)[:, None] + r].get(mode="promise_in_bounds")
-                  for ax, c in zip(p.axes, ci))
-    T = cell.shape[0]
-    pts = jnp.stack([jnp.broadcast_to(xs[:, :, None, None], (T, b, b, b)),
-                     jnp.broadcast_to(ys[:, None, :, None], (T, b, b, b)),
-                     jnp.broadcast_to(zs[:, None, None, :], (T, b, b, b))], -1)
-    one = lambda K, R, t, d, x: project_camera(K, R, t, d, x, p.rig.distorted)
+    loc = np.stack(np.meshgrid(*[np.arange(b)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = jnp.stack([ax.at[(c * b)[:, None] + jnp.asarray(loc[:, a], jnp.int32)].get(
+        mode="promise_in_bounds") for a, (ax, c) in enumerate(zip(p.axes, ci))], -1)
     rig = p.rig
-    uv, z = jax.vmap(one)(rig.K[cam], rig.R[cam], rig.t[cam], rig.dist[cam],
-                          pts.reshape(T, b ** 3, 3))
+    one = lambda K, R, t, d, x: project_camera(K, R, t, d, x, rig.distorted)
+    uv, z = jax.vmap(one)(rig.K[cam], rig.R[cam], rig.t[cam], rig.dist[cam], pts)
     col = jnp.floor(uv[..., 0] + 0.5).astype(jnp.int32)
     row = jnp.floor(uv[..., 1] + 0.5).astype(jnp.int32)
     in_image = (z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
@@ -471,6 +555,7 @@ def carve(p: CarvePlan, silhouettes) -> SparseHull:
     test_cell = partial_idx.at[jnp.minimum(slot, p.max_partial - 1)].get(
         mode="promise_in_bounds")
     hit = _carve_tests(p, silhouettes, jnp.minimum(test_cell, n_cells - 1), cam)
+
     b3 = p.block ** 3
     occ = jnp.ones((p.max_partial, b3), jnp.uint8).at[slot].min(
         hit.astype(jnp.uint8), mode="drop", indices_are_sorted=True)
