@@ -190,8 +190,8 @@ def _children(cells_shape) -> np.ndarray:
     return idx.reshape(-1, g ** 3).astype(np.int32)
 
 
-def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
-         max_boundary: int = 4096, outside: str = "carve", max_coarse: int | None = None,
+def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 6144,
+         max_boundary: int = 2048, outside: str = "carve", max_coarse: int | None = None,
          max_tests: int | None = None, pixel_table: bool | None = None) -> CarvePlan:
     """Precompute the cells' image rectangles for a static rig and grid.
 
@@ -199,8 +199,8 @@ def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
     max_partial / max_boundary: fixed list sizes for partial cells and for full
     cells on the hull's boundary; max_coarse: list size for coarse cells
     (COARSE^3 cells) that are partial or touch a non-full one (default
-    max_partial / 4); max_tests: list size for the (partial cell, camera) pairs
-    whose voxels are looked up (default 3 * max_partial); outside: "carve" or
+    max_partial / 3); max_tests: list size for the (partial cell, camera) pairs
+    whose voxels are looked up (default 8/3 max_partial); outside: "carve" or
     "keep" (module docstring); pixel_table: precompute the pixel of every voxel
     in every camera (one or two bytes per voxel and camera; the default, unless
     that exceeds PIXEL_TABLE_MAX_BYTES) instead of projecting voxels per frame.
@@ -210,8 +210,8 @@ def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 8192,
     if block < 1 or any(s % block for s in grid.shape):
         raise ValueError(f"block {block} must divide the grid shape {grid.shape}")
     check_grid_seen(rig, grid)
-    max_coarse = max(1, max_partial // 4) if max_coarse is None else max_coarse
-    max_tests = 3 * max_partial if max_tests is None else max_tests
+    max_coarse = max(1, max_partial // 3) if max_coarse is None else max_coarse
+    max_tests = max(rig.n_cameras, 8 * max_partial // 3) if max_tests is None else max_tests
     cells_shape = tuple(s // block for s in grid.shape)
     children = _children(cells_shape)
     keep = outside == "keep"
@@ -323,7 +323,8 @@ def _block_table(silhouettes):
     silhouette pixel counts of PIXEL_BLOCK x PIXEL_BLOCK blocks (zero first row/col).
 
     Block counts are sums of strided slices (XLA's CPU reduces small inner axes
-    slowly) and the prefix sums are sequential loops (faster there than cumsum);
+    slowly) and the prefix sums a loop over rows and small matmuls along them
+    (both faster there than cumsum);
     float32 keeps the table exact below 2^24 pixels.
     """
     C, H, W = silhouettes.shape
@@ -331,7 +332,7 @@ def _block_table(silhouettes):
     hb, wb = -(-H // B), -(-W // B)
     s = jnp.pad(silhouettes, ((0, 0), (0, hb * B - H), (0, wb * B - W))).astype(jnp.uint8)
     counts = sum(s[:, i::B, j::B] for i in range(B) for j in range(B))
-    table = _prefix_sum(_prefix_sum(counts.astype(jnp.float32), 1), 2)
+    table = _prefix_sum_mm(_prefix_sum(counts.astype(jnp.float32), 1), 2)
     return jnp.pad(table, ((0, 0), (1, 0), (1, 0)))
 
 
@@ -344,6 +345,23 @@ def _prefix_sum(x, axis):
     xs = jnp.moveaxis(x, axis, 0)
     _, out = jax.lax.scan(step, jnp.zeros(xs.shape[1:], x.dtype), xs)
     return jnp.moveaxis(out, 0, axis)
+
+
+def _prefix_sum_mm(x, axis, L: int = 16):
+    """Inclusive prefix sum along `axis` as two small triangular matmuls (within
+    blocks of L, then over the block totals); exact for float32 integer counts
+    below 2^24."""
+    n = x.shape[axis]
+    nb = -(-n // L)
+    x = jnp.moveaxis(x, axis, -1)
+    lead = x.shape[:-1]
+    x = jnp.pad(x, [(0, 0)] * len(lead) + [(0, nb * L - n)]).reshape(lead + (nb, L))
+    within = jnp.einsum("...bi,ij->...bj", x, jnp.triu(jnp.ones((L, L), x.dtype)),
+                        precision="highest")
+    off = jnp.einsum("...i,ij->...j", within[..., -1],
+                     jnp.triu(jnp.ones((nb, nb), x.dtype), 1), precision="highest")
+    out = (within + off[..., None]).reshape(lead + (nb * L,))[..., :n]
+    return jnp.moveaxis(out, -1, axis)
 
 
 class _CellTests(NamedTuple):
@@ -675,7 +693,7 @@ _dense_jit = eqx.filter_jit(to_dense)
 
 
 def visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve",
-                block: int = 4, max_partial: int = 8192, max_boundary: int = 4096):
+                block: int = 4, max_partial: int = 6144, max_boundary: int = 2048):
     """Visual hull of (C, H, W) bool silhouettes -> bool array of `grid.shape`.
 
     A convenience around `plan` + `carve` + `to_dense`; build the plan once and
