@@ -10,12 +10,14 @@ optimum alpha_i = s_i^2 / (mean_m q_im^2 - s_i)).
 
 Fitted by Tipping & Faul's fast marginal-likelihood method (AISTATS 2003): each
 iteration adds, re-estimates or deletes the one basis function that raises the
-marginal likelihood most, with rank-one updates of the posterior; every
-`noise_every` iterations beta is re-estimated and the posterior recomputed from a
-Cholesky factor. Pruning is a mask over the B basis functions and the posterior
+marginal likelihood most and recomputes the posterior statistics from a Cholesky
+factor of the active set (never an explicit inverse); every `noise_every`
+iterations beta is re-estimated. Pruning is a mask over the B basis functions and the posterior
 lives in a fixed number of slots (`capacity`), so every shape is static and the
-whole fit is one `lax.while_loop`. It stops when no action gains more than `tol`
-nats and beta has settled.
+whole fit is one `lax.while_loop`. It stops when the best of all candidate actions
+(add, re-estimate or delete any basis function) would raise the log marginal
+likelihood by less than `tol` nats and the last noise update moved log beta by less
+than `beta_tol`: the fit is then at a local optimum to within `tol`.
 """
 
 from __future__ import annotations
@@ -88,7 +90,6 @@ class _State(NamedTuple):
     alpha: jax.Array      # (B,), meaningful where active
     slots: jax.Array      # (C,) int: basis index held by each slot, B when free
     beta: jax.Array       # ()
-    Sigma: jax.Array      # (C, C) posterior covariance, zero on free slots
     mu: jax.Array         # (C, M) posterior mean, zero on free slots
     S: jax.Array          # (B,) Tipping & Faul's S_i
     Q: jax.Array          # (B, M) Q_im
@@ -107,40 +108,56 @@ class _Problem(NamedTuple):
     N: jax.Array
 
 
-def _recompute(pb, slots, alpha, beta):
-    """Posterior on the occupied slots and S, Q of every basis, from a Cholesky factor."""
+def _factor(pb, slots, alpha, beta):
+    """Lower Cholesky factor of H = A + beta Phi_a^T Phi_a on the slots; (C, C)."""
     B = pb.Gp.shape[0] - 1
     used = slots < B
-    u = used.astype(pb.Gp.dtype)
-    uu = u[:, None] * u[None, :]
-    GA = pb.Gp[:B, slots]                               # (B, C)
     H = (jnp.diag(jnp.where(used, jnp.append(alpha, 1.0)[slots], 1.0))
          + beta * pb.Gp[slots][:, slots])
-    L = jnp.linalg.cholesky(H)
-    Sigma = jsl.cho_solve((L, True), jnp.eye(slots.shape[0], dtype=H.dtype)) * uu
-    mu = beta * Sigma @ pb.PTp[slots]
-    GS = GA @ Sigma
-    S = beta * jnp.diagonal(pb.Gp)[:B] - beta**2 * jnp.sum(GS * GA, axis=1)
-    Q = beta * pb.PTp[:B] - beta**2 * GS @ pb.PTp[slots]
-    return Sigma, mu, S, Q
+    return jnp.linalg.cholesky(H)
+
+
+def _statistics(pb, slots, alpha, beta):
+    """Posterior mean on the slots (C, M) and S (B,), Q (B, M) of every basis function,
+    from a Cholesky factor of H: S = beta phi^T phi - beta^2 |L^-1 Phi_a^T phi|^2."""
+    B = pb.Gp.shape[0] - 1
+    L = _factor(pb, slots, alpha, beta)
+    W = jsl.solve_triangular(L, pb.Gp[slots, :B], lower=True)        # (C, B)
+    b = jsl.solve_triangular(L, pb.PTp[slots], lower=True)           # (C, M)
+    mu = beta * jsl.solve_triangular(L, b, lower=True, trans=1)
+    S = beta * jnp.diagonal(pb.Gp)[:B] - beta**2 * jnp.sum(W * W, axis=0)
+    Q = beta * pb.PTp[:B] - beta**2 * W.T @ b
+    return mu, S, Q
+
+
+def _covariance(pb, st):
+    """Posterior covariance of a weight column on the slots, zero on free ones; (C, C)."""
+    u = (st.slots < pb.Gp.shape[0] - 1).astype(st.mu.dtype)
+    L = _factor(pb, st.slots, st.alpha, st.beta)
+    return jsl.cho_solve((L, True), jnp.eye(L.shape[0], dtype=L.dtype)) * u[:, None] * u[None, :]
 
 
 def _noise_update(pb, st):
-    """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then recompute."""
+    """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then new statistics."""
     B, M = st.S.shape[0], st.Q.shape[1]
     used = st.slots < B
     resid = (pb.TT - 2 * jnp.sum(st.mu * pb.PTp[st.slots])
              + jnp.sum(st.mu * (pb.Gp[st.slots][:, st.slots] @ st.mu)))
-    gamma = jnp.where(used, 1.0 - jnp.append(st.alpha, 1.0)[st.slots] * jnp.diagonal(st.Sigma), 0.0)
+    dSigma = jnp.diagonal(_covariance(pb, st))
+    gamma = jnp.where(used, 1.0 - jnp.append(st.alpha, 1.0)[st.slots] * dSigma, 0.0)
     beta = M * jnp.maximum(pb.N - jnp.sum(gamma), 1.0) / jnp.maximum(resid, 1e-12 * pb.TT)
-    Sigma, mu, S, Q = _recompute(pb, st.slots, st.alpha, beta)
-    return st._replace(beta=beta, Sigma=Sigma, mu=mu, S=S, Q=Q, it=st.it + 1,
+    mu, S, Q = _statistics(pb, st.slots, st.alpha, beta)
+    return st._replace(beta=beta, mu=mu, S=S, Q=Q, it=st.it + 1,
                        dlogbeta=jnp.abs(jnp.log(beta / st.beta)))
 
 
 def _basis_update(pb, st, alpha_max):
-    """Add, re-estimate or delete the basis function with the largest log-ML gain."""
-    M = st.Q.shape[1]
+    """Add, re-estimate or delete the basis function with the largest log-ML gain.
+
+    The statistics are then recomputed from a Cholesky factor rather than by Tipping
+    & Faul's rank-one updates: with smooth bases H is ill-conditioned and the rank-one
+    updates drift within a few steps."""
+    B, M = st.S.shape[0], st.Q.shape[1]
     act, alpha, S, Q = st.active, st.alpha, st.S, st.Q
     denom = jnp.where(act, alpha - S, 1.0)
     s = jnp.where(act, alpha * S / denom, S)
@@ -157,62 +174,25 @@ def _basis_update(pb, st, alpha_max):
     g_add = 0.5 * M * (ratio - 1.0 - jnp.log(jnp.where(relevant, ratio, 1.0)))
     safe_alpha = jnp.where(act, alpha, 1.0)
     g_del = -0.5 * (q2 / (s + safe_alpha) - M * jnp.log1p(s / safe_alpha))
-    can_add = relevant & (new_alpha < alpha_max) & jnp.any(st.slots == S.shape[0])
+    can_add = relevant & (new_alpha < alpha_max) & jnp.any(st.slots == B)
     gain = jnp.where(act & relevant, g_reest,
                      jnp.where(act, jnp.where(jnp.sum(act) > 1, g_del, -jnp.inf),
                                jnp.where(can_add, g_add, -jnp.inf)))
     # a basis function (nearly) in the span of the active ones has S ~ 0: no candidate
     gain = jnp.where(jnp.isfinite(gain) & (S > 1e-10 * jnp.max(S)), gain, -jnp.inf)
     j = jnp.argmax(gain)
-    kind = jnp.where(act[j] & relevant[j], 0, jnp.where(act[j], 2, 1))  # 0 re-est, 1 add, 2 del
-    st = jax.lax.switch(kind, [_reestimate, _add, _delete], pb, st, j, new_alpha[j])
-    return st._replace(it=st.it + 1, gain=gain[j])
-
-
-def _downdate(pb, st, k, kappa):
-    """Sigma -= kappa Sigma_k Sigma_k^T and the matching mu, S, Q (T&F appendix)."""
-    B = st.S.shape[0]
-    Sk, mu_k = st.Sigma[:, k], st.mu[k]
-    v = st.beta * pb.Gp[:B, st.slots] @ Sk
-    return st._replace(Sigma=st.Sigma - kappa * jnp.outer(Sk, Sk),
-                       mu=st.mu - kappa * jnp.outer(Sk, mu_k),
-                       S=st.S + kappa * v**2, Q=st.Q + kappa * jnp.outer(v, mu_k))
-
-
-def _reestimate(pb, st, j, a_new):
-    k = jnp.argmax(st.slots == j)
-    kappa = 1.0 / (st.Sigma[k, k] + 1.0 / (a_new - st.alpha[j]))
-    return _downdate(pb, st, k, kappa)._replace(alpha=st.alpha.at[j].set(a_new))
-
-
-def _delete(pb, st, j, a_new):
-    B = st.S.shape[0]
-    k = jnp.argmax(st.slots == j)
-    st = _downdate(pb, st, k, 1.0 / st.Sigma[k, k])
-    keep = jnp.ones(st.slots.shape[0], st.Sigma.dtype).at[k].set(0.0)
-    return st._replace(active=st.active.at[j].set(False), slots=st.slots.at[k].set(B),
-                       Sigma=st.Sigma * keep[:, None] * keep[None, :], mu=st.mu * keep[:, None])
-
-
-def _add(pb, st, j, a_new):
-    B = st.S.shape[0]
-    k = jnp.argmax(st.slots == B)                 # first free slot
-    GA = pb.Gp[:B, st.slots]
-    s_jj = 1.0 / (a_new + st.S[j])
-    mu_j = s_jj * st.Q[j]
-    z = st.beta * st.Sigma @ GA[j]              # beta Sigma Phi_a^T phi_j (zero on free slots)
-    col = (-s_jj * z).at[k].set(s_jj)           # new column k of Sigma
-    Sigma = (st.Sigma + s_jj * jnp.outer(z, z)).at[:, k].set(col).at[k, :].set(col)
-    mu = (st.mu - jnp.outer(z, mu_j)).at[k].set(mu_j)
-    v = st.beta * (pb.Gp[:B, j] - GA @ z)
-    return st._replace(
-        active=st.active.at[j].set(True), alpha=st.alpha.at[j].set(a_new),
-        slots=st.slots.at[k].set(j), Sigma=Sigma, mu=mu,
-        S=st.S - s_jj * v**2, Q=st.Q - jnp.outer(v, mu_j))
+    delete = act[j] & ~relevant[j]
+    slots = jnp.where(act[j], jnp.where(delete, st.slots.at[jnp.argmax(st.slots == j)].set(B),
+                                        st.slots),
+                      st.slots.at[jnp.argmax(st.slots == B)].set(j))
+    alpha = alpha.at[j].set(jnp.where(delete, alpha[j], new_alpha[j]))
+    mu, S, Q = _statistics(pb, slots, alpha, st.beta)
+    return st._replace(active=act.at[j].set(~delete), alpha=alpha, slots=slots, mu=mu, S=S, Q=Q,
+                       it=st.it + 1, gain=gain[j])
 
 
 @eqx.filter_jit
-def _solve(Phi, T, capacity, max_iter, noise_every, tol, alpha_max):
+def _solve(Phi, T, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
     N, M = T.shape
     B = Phi.shape[1]
     G = Phi.T @ Phi
@@ -228,13 +208,12 @@ def _solve(Phi, T, capacity, max_iter, noise_every, tol, alpha_max):
         M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
     active = jnp.zeros(B, bool).at[j0].set(True)
     slots = jnp.full(capacity, B).at[0].set(j0)
-    Sigma, mu, S, Q = _recompute(pb, slots, alpha, beta)
+    mu, S, Q = _statistics(pb, slots, alpha, beta)
     inf = jnp.asarray(jnp.inf, G.dtype)
-    state = _State(active, alpha, slots, beta, Sigma, mu, S, Q, jnp.asarray(0), inf, inf)
+    state = _State(active, alpha, slots, beta, mu, S, Q, jnp.asarray(0), inf, inf)
 
     def cond(st):
-        settled = (st.gain < tol) & (st.dlogbeta < 1e-6)
-        return (st.it < max_iter) & ~settled
+        return (st.it < max_iter) & ~((st.gain < tol) & (st.dlogbeta < beta_tol))
 
     def body(st):
         return jax.lax.cond(st.it % noise_every == noise_every - 1,
@@ -243,15 +222,15 @@ def _solve(Phi, T, capacity, max_iter, noise_every, tol, alpha_max):
 
     state = jax.lax.while_loop(cond, body, state)
     converged = ~cond(state._replace(it=jnp.asarray(0)))
-    # finish on a noise update + exact recompute, so the posterior is the closed form
-    return _noise_update(pb, state), converged
+    return state, _covariance(pb, state), converged
 
 
 def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter: int = 2000,
-        noise_every: int = 25, tol: float = 1e-6, alpha_max: float = 1e12) -> tuple[RVM, FitInfo]:
+        noise_every: int = 5, tol: float = 1e-4, beta_tol: float = 1e-4,
+        alpha_max: float = 1e12) -> tuple[RVM, FitInfo]:
     """Fit a multivariate RVM, X (N, D) -> Y (N, M) or (N,), in float64.
 
-    `lengthscale` of the RBF basis; default: the median pairwise distance of X over
+    `lengthscale` of the RBF basis (input units); default: the median pairwise distance of X over
     sqrt(2). At most `capacity` basis functions are active at once (the posterior
     lives in that many slots; FitInfo.full says when the cap was hit). Returns the
     model (compacted to its relevance vectors, in the caller's default float dtype)
@@ -281,13 +260,14 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     with jax.enable_x64(True):
         Xj = jnp.asarray(X)
         Phi = design_matrix(Xj, Xj, jnp.asarray(lengthscale))
-        st, converged = _solve(Phi, jnp.asarray((Y - y_mean) / y_scale), capacity, max_iter,
-                               noise_every, tol, alpha_max)
+        st, Sigma, converged = _solve(Phi, jnp.asarray((Y - y_mean) / y_scale), capacity,
+                                      max_iter,
+                               noise_every, tol, beta_tol, alpha_max)
         slots = np.asarray(st.slots)
         order = np.argsort(slots)
         order = order[slots[order] < B]                 # occupied slots by basis index
         basis = slots[order]
-        mu, cov = np.asarray(st.mu)[order], np.asarray(st.Sigma)[np.ix_(order, order)]
+        mu, cov = np.asarray(st.mu)[order], np.asarray(Sigma)[np.ix_(order, order)]
         alpha = np.asarray(st.alpha)[basis]
         has_bias = bool(basis.size and basis[-1] == B - 1)
         if not has_bias:                                # keep a (zero) bias row
