@@ -260,9 +260,9 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     with jax.enable_x64(True):
         Xj = jnp.asarray(X)
         Phi = design_matrix(Xj, Xj, jnp.asarray(lengthscale))
-        st, Sigma, converged = _solve(Phi, jnp.asarray((Y - y_mean) / y_scale), capacity,
-                                      max_iter,
-                               noise_every, tol, beta_tol, alpha_max)
+        T = jnp.asarray((Y - y_mean) / y_scale)
+        st, Sigma, converged = _solve(Phi, T, capacity, max_iter, noise_every, tol, beta_tol,
+                                      alpha_max)
         slots = np.asarray(st.slots)
         order = np.argsort(slots)
         order = order[slots[order] < B]                 # occupied slots by basis index
