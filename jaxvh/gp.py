@@ -148,6 +148,34 @@ def _check_xy(X, Y) -> None:
             raise ValueError(f"{name} contains non-finite values")
 
 
+@jax.custom_vjp
+def _gaussian_energy(K: jax.Array, Y: jax.Array) -> jax.Array:
+    """D/2 log|K| + 1/2 tr(K^-1 Y Y^T) for K (N, N) SPD, Y (N, D); ()."""
+    return _gaussian_energy_fwd(K, Y)[0]
+
+
+def _gaussian_energy_fwd(K, Y):
+    L = cholesky(K)
+    A = jsl.solve_triangular(L, Y, lower=True)
+    value = Y.shape[1] * jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * jnp.sum(A * A)
+    return value, (L, A)
+
+
+def _gaussian_energy_bwd(res, g):
+    # d/dK = 1/2 (D K^-1 - alpha alpha^T) = 1/2 L^-T (D I - A A^T) L^-1, alpha = K^-1 Y:
+    # two triangular solves with the factor, instead of differentiating the Cholesky
+    L, A = res
+    N, D = A.shape
+    inner = D * jnp.eye(N, dtype=A.dtype) - A @ A.T
+    half = jsl.solve_triangular(L, inner, lower=True, trans=1)            # L^-T inner
+    dK = 0.5 * jsl.solve_triangular(L, half.T, lower=True, trans=1).T     # ... L^-1
+    dY = jsl.solve_triangular(L, A, lower=True, trans=1)                  # alpha
+    return g * dK, g * dY
+
+
+_gaussian_energy.defvjp(_gaussian_energy_fwd, _gaussian_energy_bwd)
+
+
 def log_marginal_likelihood(kernel: Kernel, X: jax.Array, Y: jax.Array,
                             log_scales: jax.Array | None = None,
                             jitter: float = DEFAULT_JITTER) -> jax.Array:
@@ -155,14 +183,13 @@ def log_marginal_likelihood(kernel: Kernel, X: jax.Array, Y: jax.Array,
 
     Output j is y_j = f_j / w_j with w = exp(`log_scales`) (D,) (GPDM's W), so
     log p = N sum log w - ND/2 log 2pi - D/2 log|K| - 1/2 tr(K^-1 Y W^2 Y^T).
+    Reverse-mode gradients use the closed form through the Cholesky factor.
     """
     N, D = Y.shape
-    L = cholesky(kernel.gram(X, jitter))
     Yw = Y if log_scales is None else Y * jnp.exp(log_scales)
-    A = jsl.solve_triangular(L, Yw, lower=True)
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
     lw = 0.0 if log_scales is None else N * jnp.sum(log_scales)
-    return lw - 0.5 * N * D * math.log(2 * math.pi) - 0.5 * D * logdet - 0.5 * jnp.sum(A * A)
+    energy = _gaussian_energy(kernel.gram(X, jitter), Yw)
+    return lw - 0.5 * N * D * math.log(2 * math.pi) - energy
 
 
 class GPPosterior(eqx.Module):
