@@ -10,12 +10,12 @@ The objective is the negative log posterior of Wang et al.:
         + lam * [ d/2 ln|K_X| + 1/2 tr(K_X^-1 X_out X_out^T) + sum_k |x_1^k|^2 / 2 ]
         + sum_i ln beta_i + sum_j ln alpha_j
 
-(plus the Gaussians' 2 pi constants; exponent d, not D, in the dynamics term; lam = 1, or D/d for the
-balanced GPDM). beta = (inverse squared width, inverse noise variance) of K_V and
-alpha = (RBF variance, inverse squared width, linear variance, inverse noise
-variance) of K_X carry the 1/theta priors, applied to theta itself (the MAP
-objective of Wang et al.; with the log parametrisation used for optimisation the
-priors are a penalty, not a density). Several training sequences are fitted at
+(plus the Gaussians' 2 pi constants; exponent d, not D, in the dynamics term;
+lam = 1, or D/d for the balanced GPDM). beta = (inverse squared width, inverse
+noise variance) of K_V and alpha = (RBF variance, inverse squared width, linear
+variance, inverse noise variance) of K_X carry the 1/theta priors, applied to
+theta itself (the MAP objective of Wang et al.; with the log parametrisation used
+for optimisation the priors are a penalty, not a density). Several training sequences are fitted at
 once: dynamics pairs (x_{t-1}, x_t) stay within a sequence and each sequence's
 first point gets an N(0, I) prior. V is centred by its mean mu_v; the dynamics have
 zero prior mean (mu_x = 0; K_X's linear term carries the drift).
@@ -27,7 +27,6 @@ is on), so that the tracker's maps `mu_V`, `sigma2_V`, `mu_X` run at full speed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import equinox as eqx
@@ -228,12 +227,15 @@ def fit(V, d: int = 6, *, balanced: bool = False, max_steps: int = 200, solver: 
 
     Optimises X and the hyperparameters jointly in float64 for at most `max_steps`
     optimiser steps (function + gradient evaluations; a tqdm bar ticks per step).
-    `solver`: "lbfgs" (default: optimistix's BFGS, whose backtracking search starts
-    each step at an unscaled Hessian guess, accepted only 12 of 200 steps on the
-    300 x 160 benchmark, L-BFGS 185) or "bfgs". The model is returned in the caller's
-    default float dtype. Raises GPDMFitError if the result is not finite or does not
-    improve on the PCA initialisation.
+    `solver`: "lbfgs" (default) or "bfgs". Measured on the 300 x 160 -> 6 benchmark,
+    optimistix's BFGS (backtracking Armijo from a unit step on an unscaled Hessian
+    guess) accepted 12 of 200 steps, L-BFGS (scaled by its history) 186 with a far
+    lower objective. The model is returned in the caller's default float dtype.
+    Raises GPDMFitError if the result is not finite or does not improve on the PCA
+    initialisation.
     """
+    if not (isinstance(max_steps, int) and max_steps >= 0):
+        raise ValueError(f"max_steps must be an int >= 0, got {max_steps!r}")
     out_dtype = jnp.zeros(()).dtype
     with jax.enable_x64(True):
         data = prepare(V)

@@ -38,7 +38,8 @@ def _np_objective(p, V_seqs, balanced):
           + (np.exp(kv.k2.log_variance) + 1e-6) * np.eye(N))
     w = np.exp(np.asarray(p.log_w))
     nl_v = (0.5 * D * np.linalg.slogdet(Kv)[1]
-            + 0.5 * np.trace(np.linalg.solve(Kv, (V * w) @ (V * w).T)) - N * np.log(w).sum() + 0.5 * N * D * np.log(2 * np.pi))
+            + 0.5 * np.trace(np.linalg.solve(Kv, (V * w) @ (V * w).T)) - N * np.log(w).sum()
+            + 0.5 * N * D * np.log(2 * np.pi))
     starts = np.cumsum([0] + [len(s) for s in V_seqs])
     prev = np.concatenate([np.arange(a, b - 1) for a, b in zip(starts[:-1], starts[1:])])
     Xi, Xo = X[prev], X[prev + 1]
