@@ -92,18 +92,6 @@ def distance_inside(points, shapes):
     return best
 
 
-def dense_surface(occ):
-    """Occupied voxels with an empty 6-neighbour (outside the array counts as empty)."""
-    pad = np.pad(occ, 1)
-    interior = np.ones_like(occ)
-    for ax in range(3):
-        for sh in (0, 2):
-            sl = [slice(1, -1)] * 3
-            sl[ax] = slice(sh, sh + occ.shape[ax])
-            interior &= pad[tuple(sl)]
-    return occ & ~interior
-
-
 def chain(a, b, r_a, r_b, n: int = 10):
     """A limb (a tapered capsule from a to b, metres) as n overlapping spheres."""
     a, b = np.asarray(a, float), np.asarray(b, float)

@@ -645,6 +645,19 @@ def surface(p: CarvePlan, hull: SparseHull):
     return occ & ~interior
 
 
+def dense_surface(occ):
+    """Dense reference: occupied voxels (bool array) with an empty 6-neighbour; beyond
+    the array counts as empty. Numpy, for training volumes and tests."""
+    pad = np.pad(occ, 1)
+    interior = np.ones_like(occ)
+    for ax in range(3):
+        for sh in (0, 2):
+            sl = [slice(1, -1)] * 3
+            sl[ax] = slice(sh, sh + occ.shape[ax])
+            interior &= pad[tuple(sl)]
+    return occ & ~interior
+
+
 def occupied_median_xy(p: CarvePlan, hull: SparseHull):
     """(2,) metres: the median x and y of the occupied voxels (voxel centres).
 

@@ -131,6 +131,28 @@ def synth(
 
 
 @app.command()
+def train(
+    sequence: Path = typer.Argument(..., help="a training sequence written by `jaxvh synth`"),
+    out: Path = typer.Option(Path("model.npz"), help="output model file"),
+    latent_dim: int = typer.Option(6, help="dimension d of the GPDM latent space"),
+    gpdm_steps: int = typer.Option(200, help="optimiser budget of the GPDM fit"),
+) -> None:
+    """Learn a motion model (GPDM, RVMs, pose PCA) from a training sequence."""
+    from jaxvh import model, synth as studio
+
+    seq = studio.load(sequence)
+    m, summary = model.train(seq, model.TrainConfig(latent_dim=latent_dim,
+                                                    gpdm_steps=gpdm_steps))
+    model.save(m, out)
+    rv = summary["relevance_vectors"]
+    typer.echo(f"{summary['frames']} frames -> latent dimension {summary['latent_dim']}, "
+               f"pose dimensions {summary['pose_dim']}; GPDM objective "
+               f"{summary['gpdm_objective']:.1f} after {summary['gpdm_steps']} steps")
+    typer.echo("relevance vectors: " + ", ".join(f"{k} {v}" for k, v in rv.items()))
+    typer.echo(f"trained in {summary['seconds']:.1f} s -> {out}")
+
+
+@app.command()
 def version() -> None:
     """Print the jaxvh version."""
     from jaxvh import __version__

@@ -51,7 +51,7 @@ def test_surface_and_median_match_dense_numpy(rig, grid):
     listed = np.zeros(grid.shape, bool)
     keep = surf.reshape(-1)
     listed[tuple(vox[keep].T)] = True
-    np.testing.assert_array_equal(listed, analytic.dense_surface(dense))
+    np.testing.assert_array_equal(listed, carve.dense_surface(dense))
     med = np.median(grid.centres()[dense][:, :2], axis=0)
     np.testing.assert_allclose(np.asarray(carve.occupied_median_xy(p, hull)), med,
                                atol=grid.voxel_size / 2 + 1e-6)
@@ -62,7 +62,7 @@ def test_hull_touching_the_grid_border_has_surface_there(rig):
     sil = analytic.silhouettes(rig, [("sphere", (0, 0, 0.8), 0.6)])
     p = carve.plan(rig, grid)
     hull = carve.carve(p, jnp.asarray(sil))
-    assert int(carve.surface(p, hull).sum()) == analytic.dense_surface(np.ones(grid.shape, bool)).sum()
+    assert int(carve.surface(p, hull).sum()) == carve.dense_surface(np.ones(grid.shape, bool)).sum()
 
 
 def test_empty_silhouettes_give_empty_hull(rig, grid):

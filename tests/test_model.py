@@ -1,0 +1,87 @@
+import json
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxvh import gpdm, model, rvm, synth
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    seq = synth.generate("walk", "loose", 8, 60, subject=0, seed=0, progress=False)
+    m, summary = model.train(seq, model.TrainConfig(gpdm_steps=60), progress=False)
+    return seq, m, summary
+
+
+def test_training_descriptors_are_normalised_and_smooth_in_time():
+    seq = synth.generate("walk", "tight", 8, 4, subject=1, seed=3, progress=False)
+    V = model.training_descriptors(seq, progress=False)
+    assert V.shape == (4, 160) and np.all(np.isfinite(V))
+    np.testing.assert_allclose(V[:, :80].sum(1), 1.0, rtol=1e-5)
+    # Walking forward: the heading barely changes, so neighbouring frames' descriptors
+    # are close, far closer than to a different pose of another motion.
+    jump = synth.generate("jump", "tight", 8, 1, subject=1, seed=3, progress=False)
+    W = model.training_descriptors(jump, progress=False)
+    assert np.linalg.norm(V[1] - V[0]) < np.linalg.norm(W[0] - V[0])
+
+
+def test_train_summary_and_maps(trained):
+    seq, m, summary = trained
+    assert summary["latent_dim"] == 6 and summary["frames"] == 60
+    assert 1 <= summary["pose_dim"] <= 28
+    X = np.asarray(m.gpdm.X)
+    # f^-1 maps the training descriptors back near their own latent points.
+    Xhat, _ = jax.vmap(lambda v: rvm.predict(m.inverse_map, v))(m.train_descriptors)
+    err = np.linalg.norm(np.asarray(Xhat) - X, axis=1)
+    spread = np.linalg.norm(X - X.mean(0), axis=1).mean()
+    assert np.median(err) < 0.2 * spread
+    # The pose chain latent -> pose latent -> joint angles reproduces the training poses.
+    Z, _ = jax.vmap(lambda x: rvm.predict(m.pose_map, x))(m.gpdm.X)
+    angles = jax.vmap(lambda z: m.pose_pca.mean + z @ m.pose_pca.components)(Z)
+    rms = np.sqrt(np.mean((np.asarray(angles) - seq.joint_angles) ** 2))
+    assert rms < 0.5 * np.std(seq.joint_angles, axis=0).mean() + 1.0
+
+
+def test_model_file_roundtrip(trained, tmp_path):
+    _, m, _ = trained
+    model.save(m, tmp_path / "m.npz")
+    back = model.load(tmp_path / "m.npz")
+    leaves, tree = jax.tree.flatten(m)
+    back_leaves, back_tree = jax.tree.flatten(back)
+    assert tree == back_tree
+    for a, b in zip(leaves, back_leaves):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    x = m.gpdm.X[3]
+    np.testing.assert_array_equal(gpdm.mu_V(back.gpdm, x), gpdm.mu_V(m.gpdm, x))
+
+
+def test_foreign_corrupt_and_newer_model_files_are_rejected(trained, tmp_path):
+    _, m, _ = trained
+    (tmp_path / "text.npz").write_text("hello")
+    with pytest.raises(ValueError, match="not a jaxvh model file"):
+        model.load(tmp_path / "text.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a jaxvh model file"):
+        model.load(tmp_path / "other.npz")
+    model.save(m, tmp_path / "m.npz")
+    with np.load(tmp_path / "m.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    header = json.loads(arrays["header"].tobytes())
+    header["version"] = model.VERSION + 1
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    np.savez(tmp_path / "newer.npz", **arrays)
+    with pytest.raises(ValueError, match="newer"):
+        model.load(tmp_path / "newer.npz")
+    header["version"] = model.VERSION
+    header["tree"]["class"] = "os:system"
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    np.savez(tmp_path / "evil.npz", **arrays)
+    with pytest.raises(ValueError, match="foreign class"):
+        model.load(tmp_path / "evil.npz")
+    raw = (tmp_path / "m.npz").read_bytes()
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="not a jaxvh model file"):
+        model.load(tmp_path / "cut.npz")
