@@ -1,0 +1,334 @@
+"""Pose tracking: the particle filter with the visual hull constraint (paper Section 6-7),
+and the baselines M1-M4, behind one `init` / `step` pair.
+
+One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
+
+1. visual hull of the silhouettes (`jaxvh.carve`), surface voxels, reference axis;
+2. particle reliabilities c(x_i) = exp(-sigma_V^2(x_i) / w_particle) (10) and their
+   descriptors f(x_i) = mu_V(x_i) (5);
+3. orientation: the hull's descriptor v^theta on a grid of `subdivisions` candidates
+   per azimuth bin (one fine histogram, exact shifts), theta-hat maximising the
+   reliability-weighted normalised cross-correlation with the f(x_i) within `window`
+   candidates of the last orientation; over the full circle against the training
+   descriptors at the first frame and whenever the track was lost;
+4. v = v^theta-hat;
+5. per particle: carving (9) of v's radius half where r_rv < r_vh, penalty (8), and
+   f^-1 of each carved descriptor; c(f^-1(v)) of the input with w_input;
+6. log-likelihoods -|x_i^theta - x_i|^2 / nu + log c(x_i) - log P_i, added to the
+   log-weights;
+7. the weighted mean of the particles -> RVM -> pose latent -> PCA inverse -> angles;
+8. systematic resampling when the effective sample size falls under
+   `ess_threshold * n_particles`, then particles shifted by mu_X (7) plus Gaussian
+   process noise.
+
+Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
+silhouettes, a subject out of view) leaves the weights and the orientation as they
+were and marks the track lost; the next good frame re-seeds the particles around
+f^-1 of its descriptor, with a full-circle orientation search. No NaN arises: weights
+live in log space and every ratio has a floor.
+
+Gradients: the step is differentiable in the continuous parameters (nu, w, C^p,
+process noise, through reparameterised noise). The orientation is a discrete argmax
+and resampling picks indices; both are constants for the gradient (the resampled
+particles keep their pathwise gradient, the standard stop-gradient estimator).
+
+Methods (`Tracker.method`): "M1" direct detection (RVM descriptor -> joint angles),
+"M2" detection through the descriptor PCA, "M3" detection through f^-1 and the pose
+regression, "M4" the particle filter without the visual hull constraint (the
+likelihood compares each particle with f^-1(v)), "M5" the proposed method. M1-M3
+find the orientation against the training descriptors.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvh import carve, descriptor, gpdm, pca, rvm
+from jaxvh.cameras import Rig
+from jaxvh.model import Model
+
+METHODS = ("M1", "M2", "M3", "M4", "M5")
+
+
+class Tracker(eqx.Module):
+    """A model ready to track with one rig: the carving plan, the subject's height
+    body_height () m, and the static settings of the step."""
+
+    model: Model
+    plan: carve.CarvePlan
+    body_height: jax.Array
+    method: str = eqx.field(static=True, default="M5")
+    n_particles: int = eqx.field(static=True, default=256)
+    subdivisions: int = eqx.field(static=True, default=4)
+    window: int = eqx.field(static=True, default=8)
+    min_surface: int = eqx.field(static=True, default=50)
+
+    @property
+    def n_candidates(self) -> int:
+        return self.model.config.descriptor.n_azimuth * self.subdivisions
+
+
+class TrackerParams(NamedTuple):
+    """Continuous hyperparameters (arrays, differentiable): nu (likelihood width,
+    latent units squared), w_particle / w_input (reliability weights of (10)),
+    penalty_const (C^p of (8), radius units / H), process_noise (latent std per
+    frame), ess_threshold (fraction of n_particles), seed_spread (latent std of
+    re-seeded particles)."""
+
+    nu: jax.Array
+    w_particle: jax.Array
+    w_input: jax.Array
+    penalty_const: jax.Array
+    process_noise: jax.Array
+    ess_threshold: jax.Array
+    seed_spread: jax.Array
+
+
+def default_params() -> TrackerParams:
+    """The paper's values (nu = 0.07, w = 1 and 10) and ours for the rest."""
+    f = lambda v: jnp.asarray(v, jnp.float32)
+    return TrackerParams(nu=f(0.07), w_particle=f(1.0), w_input=f(10.0),
+                         penalty_const=f(0.1), process_noise=f(0.05),
+                         ess_threshold=f(0.5), seed_spread=f(0.1))
+
+
+class TrackerState(NamedTuple):
+    """key; particles (P, d) latent points predicted for this frame; log_weights (P,)
+    normalised; theta_step () int32 index of the last orientation candidate; lost ()
+    bool: re-seed and search the full circle at the next good frame."""
+
+    key: jax.Array
+    particles: jax.Array
+    log_weights: jax.Array
+    theta_step: jax.Array
+    lost: jax.Array
+
+
+class Estimate(NamedTuple):
+    """joint_angles (J,) degrees; latent (d,) volume latent; theta () rad, the rotation
+    that turns the hull into the body's own heading (heading = -theta); valid () bool
+    (the hull was usable); ess () effective sample size; overflow () bool (a carving
+    list overflowed: raise its size in the plan)."""
+
+    joint_angles: jax.Array
+    latent: jax.Array
+    theta: jax.Array
+    valid: jax.Array
+    ess: jax.Array
+    overflow: jax.Array
+
+
+def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5",
+                 body_height: float | None = None, n_particles: int = 256,
+                 subdivisions: int = 4, window: int = 8, min_surface: int = 50,
+                 **plan_options) -> Tracker:
+    """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
+    the training subject's; `estimate_body_height` gives one from silhouettes)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if n_particles < 1 or subdivisions < 1 or window < 0:
+        raise ValueError("n_particles and subdivisions must be >= 1 and window >= 0")
+    height = model.body_height if body_height is None else float(body_height)
+    if not (np.isfinite(height) and 0.5 < height < 3.0):
+        raise ValueError(f"body_height must be a person's height in metres, got {height}")
+    p = carve.plan(rig, grid, **plan_options)
+    return Tracker(model, p, jnp.float32(height), method, n_particles, subdivisions,
+                   window, min_surface)
+
+
+def estimate_body_height(tracker: Tracker, silhouettes_frames) -> float:
+    """Body height m from the visual hull: the median over frames (F, C, H, W) of the
+    hull's top above the floor (raised arms in some frames do not dominate)."""
+    tops = []
+    for sil in silhouettes_frames:
+        hull = _carve_jit(tracker.plan, jnp.asarray(carve.check_silhouettes(tracker.plan.rig, sil)))
+        occ = np.asarray(carve.to_dense(tracker.plan, hull))
+        if occ.any():
+            k = np.flatnonzero(occ.any(axis=(0, 1)))[-1]
+            g = tracker.plan.grid
+            tops.append(g.origin[2] + (k + 1) * g.voxel_size
+                        - tracker.model.config.descriptor.floor)
+    if not tops:
+        raise ValueError("no frame has a visual hull: cannot estimate the body height")
+    return float(np.median(tops))
+
+
+_carve_jit = eqx.filter_jit(carve.carve)
+
+
+def _ncc(a, b):
+    """Normalised cross-correlation of the paper (no mean removal); (D,), (D,) -> ()."""
+    return jnp.dot(a, b) / jnp.sqrt(jnp.dot(a, a) * jnp.dot(b, b) + 1e-12)
+
+
+def _observe(tracker: Tracker, silhouettes):
+    """Silhouettes -> descriptors at every orientation candidate (T, D), whether the
+    hull is usable, and the overflow flag."""
+    p = tracker.plan
+    cfg = tracker.model.config.descriptor
+    hull = carve.carve(p, silhouettes)
+    axis = carve.occupied_median_xy(p, hull)
+    pts, w = descriptor.surface_points(p, hull)
+    count, rsum = descriptor.fine_histogram(pts, w, axis, tracker.body_height,
+                                            tracker.subdivisions, config=cfg)
+    steps = jnp.arange(tracker.n_candidates)
+    V = descriptor.shifted_descriptors(count, rsum, steps, config=cfg)
+    return V, jnp.sum(count) >= tracker.min_surface, hull.overflow
+
+
+def _choose_orientation(tracker: Tracker, V, scores_tracked, use_training, lost, prev_step):
+    """Index of the best orientation candidate: scores against the training
+    descriptors (`use_training`) or `scores_tracked`; over the full circle when
+    lost, else within `window` candidates of `prev_step`."""
+    train = tracker.model.train_descriptors
+    scores_train = jnp.max(jax.vmap(lambda v: jax.vmap(lambda t: _ncc(v, t))(train))(V), axis=1)
+    scores = jnp.where(use_training, scores_train, scores_tracked)
+    n = tracker.n_candidates
+    dist = jnp.abs((jnp.arange(n) - prev_step + n // 2) % n - n // 2)
+    allowed = lost | (dist <= tracker.window)
+    return jnp.argmax(jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
+
+
+def _pose_from_latent(model: Model, x):
+    """Volume latent (d,) -> joint angles (J,) through the pose RVM and PCA."""
+    z, _ = rvm.predict(model.pose_map, x)
+    return pca.inverse(model.pose_pca, z)
+
+
+def _systematic_resample(key, log_weights, n: int):
+    """Indices (n,) of systematic resampling from normalised log-weights (P,)."""
+    cdf = jnp.cumsum(jnp.exp(log_weights))
+    u = (jax.random.uniform(key) + jnp.arange(n)) / n
+    return jnp.clip(jnp.searchsorted(cdf, u * cdf[-1]), 0, log_weights.shape[0] - 1)
+
+
+def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -> TrackerState:
+    """Initial state: particles around f^-1 of the first frame's hull, at the
+    orientation that best matches the training descriptors. Without a first frame
+    (or with an unusable one), the first `step` seeds them."""
+    d = tracker.model.latent_dim
+    P = tracker.n_particles
+    state = TrackerState(key=key, particles=jnp.zeros((P, d), jnp.float32),
+                         log_weights=jnp.full(P, -jnp.log(P), jnp.float32),
+                         theta_step=jnp.int32(0), lost=jnp.bool_(True))
+    if first_silhouettes is None:
+        return state
+    sil = carve.check_silhouettes(tracker.plan.rig, first_silhouettes)
+    return _seed_jit(tracker, params, state, jnp.asarray(sil))
+
+
+def _seed(tracker, params, state, silhouettes):
+    V, valid, _ = _observe(tracker, silhouettes)
+    step_idx = _choose_orientation(tracker, V, jnp.zeros(V.shape[0]), True, True, 0)
+    key, sub = jax.random.split(state.key)
+    particles, _ = _seeded(tracker, params, sub, V[step_idx])
+    return state._replace(key=key, particles=jnp.where(valid, particles, state.particles),
+                          theta_step=jnp.where(valid, step_idx, state.theta_step),
+                          lost=~valid)
+
+
+_seed_jit = eqx.filter_jit(_seed)
+
+
+def _seeded(tracker, params, key, v):
+    """Particles (P, d) around f^-1(v), and f^-1(v) (d,)."""
+    x_in, _ = rvm.predict(tracker.model.inverse_map, v)
+    noise = jax.random.normal(key, (tracker.n_particles, x_in.shape[0]), x_in.dtype)
+    return x_in + params.seed_spread * noise, x_in
+
+
+def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouettes):
+    """One frame: (C, H, W) bool silhouettes -> (new state, Estimate). Pure; jit it
+    once (`step_jit`), and `lax.scan` it over a sequence (`track`)."""
+    model = tracker.model
+    nb = model.config.descriptor.n_bins
+    V, valid, overflow = _observe(tracker, silhouettes)
+    key, k_seed, k_resample, k_noise = jax.random.split(state.key, 4)
+
+    c_of = lambda x, w: jnp.exp(-gpdm.sigma2_V(model.gpdm, x) / w)
+    f_old = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(state.particles)
+    c_old = jax.vmap(lambda x: c_of(x, params.w_particle))(state.particles)
+    tracked_scores = jax.vmap(lambda v: jnp.sum(c_old * jax.vmap(lambda f: _ncc(v, f))(f_old)))(V)
+    use_training = state.lost | (tracker.method in ("M1", "M2", "M3"))
+    theta_step = _choose_orientation(tracker, V, tracked_scores, use_training, state.lost,
+                                     state.theta_step)
+    theta_step = jnp.where(valid, theta_step, state.theta_step)
+    v = V[theta_step]
+
+    seeds, x_in = _seeded(tracker, params, k_seed, v)
+    reseed = state.lost & valid
+    particles = jnp.where(reseed, seeds, state.particles)
+    P = tracker.n_particles
+    log_w = jnp.where(reseed, -jnp.log(P), state.log_weights)
+
+    if tracker.method in ("M4", "M5"):
+        c = jax.vmap(lambda x: c_of(x, params.w_particle))(particles)
+        if tracker.method == "M5":
+            f = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(particles)
+            c_in = c_of(x_in, params.w_input)
+            r_vh, r_rv = v[nb:], f[:, nb:]
+            shrink = (r_vh - r_rv) * (1 - c_in) * c[:, None]
+            carved = jnp.where(r_rv < r_vh, r_vh - shrink, r_vh)                 # (9)
+            penalty = jnp.sum(jnp.maximum(r_rv - r_vh, 0), axis=1) + params.penalty_const  # (8)
+            v_carved = jnp.concatenate([jnp.broadcast_to(v[:nb], carved.shape), carved], 1)
+            x_theta, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
+            loglik = (-jnp.sum((x_theta - particles) ** 2, 1) / params.nu
+                      + jnp.log(c + 1e-30) - jnp.log(penalty))
+        else:
+            loglik = -jnp.sum((x_in - particles) ** 2, 1) / params.nu + jnp.log(c + 1e-30)
+        log_w = jnp.where(valid, log_w + loglik, log_w)
+        log_w = log_w - jax.scipy.special.logsumexp(log_w)
+        weights = jnp.exp(log_w)
+        latent = weights @ particles
+        angles = _pose_from_latent(model, latent)
+        ess = 1.0 / jnp.sum(weights ** 2)
+        idx = _systematic_resample(k_resample, jax.lax.stop_gradient(log_w), P)
+        do_resample = ess < params.ess_threshold * P
+        particles = jnp.where(do_resample, particles[idx], particles)
+        log_w = jnp.where(do_resample, -jnp.log(P), log_w)
+        noise = jax.random.normal(k_noise, particles.shape, particles.dtype)
+        particles = (jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles)
+                     + params.process_noise * noise)
+    else:
+        ess = jnp.float32(P)
+        if tracker.method == "M1":
+            angles, _ = rvm.predict(model.direct_map, v)
+            latent = x_in
+        elif tracker.method == "M2":
+            u = pca.transform(model.descriptor_pca, v)
+            z, _ = rvm.predict(model.pca_pose_map, u)
+            angles, latent = pca.inverse(model.pose_pca, z), x_in
+        else:
+            angles, latent = _pose_from_latent(model, x_in), x_in
+
+    theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
+    new_state = TrackerState(key=key, particles=particles, log_weights=log_w,
+                             theta_step=theta_step, lost=~valid)
+    return new_state, Estimate(angles, latent, theta, valid, ess, overflow)
+
+
+step_jit = eqx.filter_jit(step)
+
+
+def unpack_silhouettes(packed, width: int):
+    """(..., H, ceil(W / 8)) uint8 rows packed with np.packbits -> (..., H, W) bool."""
+    return jnp.unpackbits(packed, axis=-1, count=width).astype(bool)
+
+
+def track(tracker: Tracker, params: TrackerParams, state: TrackerState, packed_silhouettes):
+    """A whole sequence as one `lax.scan` of `step`: (T, C, H, ceil(W/8)) uint8 packed
+    silhouettes (as `jaxvh.synth` stores them) -> (final state, Estimate of (T, ...))."""
+    width = tracker.plan.rig.width
+
+    def body(s, packed):
+        return step(tracker, params, s, unpack_silhouettes(packed, width))
+
+    return jax.lax.scan(body, state, packed_silhouettes)
+
+
+track_jit = eqx.filter_jit(track)
