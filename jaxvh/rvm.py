@@ -143,7 +143,9 @@ def _noise_update(pb, st):
     used = st.slots < B
     resid = (pb.TT - 2 * jnp.sum(st.mu * pb.PTp[st.slots])
              + jnp.sum(st.mu * (pb.Gp[st.slots][:, st.slots] @ st.mu)))
-    dSigma = jnp.diagonal(_covariance(pb, st))
+    L = _factor(pb, st.slots, st.alpha, st.beta)
+    Linv = jsl.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+    dSigma = jnp.sum(Linv * Linv, axis=0)                          # diag(H^-1)
     gamma = jnp.where(used, 1.0 - jnp.append(st.alpha, 1.0)[st.slots] * dSigma, 0.0)
     beta = M * jnp.maximum(pb.N - jnp.sum(gamma), 1.0) / jnp.maximum(resid, 1e-12 * pb.TT)
     mu, S, Q = _statistics(pb, st.slots, st.alpha, beta)
