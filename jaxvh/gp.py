@@ -196,12 +196,16 @@ class GPPosterior(eqx.Module):
     """A GP conditioned on training data, with the factors prediction reuses.
 
     kernel; X (N, d) training inputs; chol (N, N) lower factor of gram(X);
+    chol_inv (N, N) its inverse, computed once by a triangular solve in the training
+    precision, so that the variance of one point is a matrix-vector product (a
+    vmapped triangular solve per particle is ~40x slower on XLA's CPU);
     alpha (N, D) = gram(X)^-1 (Y - offset); offset (D,) the prior mean.
     """
 
     kernel: Kernel
     X: jax.Array
     chol: jax.Array
+    chol_inv: jax.Array
     alpha: jax.Array
     offset: jax.Array
 
@@ -211,7 +215,7 @@ class GPPosterior(eqx.Module):
 
     def variance(self, x: jax.Array, noisy: bool = False) -> jax.Array:
         """Posterior variance of f (plus the noise if `noisy`) at one point; (d,) -> ()."""
-        v = jsl.solve_triangular(self.chol, self.kernel.cross(x, self.X), lower=True)
+        v = self.chol_inv @ self.kernel.cross(x, self.X)
         var = self.kernel.evaluate(x, x) - jnp.dot(v, v)
         return var + self.kernel.noise() if noisy else var
 
@@ -230,4 +234,5 @@ def condition(kernel: Kernel, X: jax.Array, Y: jax.Array, offset: jax.Array | No
         raise ValueError(f"offset must have shape ({Y.shape[1]},), got {offset.shape}")
     L = cholesky(kernel.gram(X, jitter))
     alpha = jsl.cho_solve((L, True), Y - offset)
-    return GPPosterior(kernel, X, L, alpha, offset)
+    L_inv = jsl.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+    return GPPosterior(kernel, X, L, L_inv, alpha, offset)

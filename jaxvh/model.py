@@ -227,6 +227,10 @@ def _decode(node, arrays):
     cls = _class(node["class"])
     if "tuple" in node:
         return cls(*[_decode(v, arrays) for v in node["tuple"]])
+    expected = {f.name for f in dataclasses.fields(cls)}
+    if set(node["fields"]) != expected:
+        raise ValueError(f"{cls.__qualname__} in the file has fields {sorted(node['fields'])}, "
+                         f"this jaxvh expects {sorted(expected)}")
     obj = object.__new__(cls)   # frozen dataclasses (equinox Modules): set fields directly
     for name, value in node["fields"].items():
         object.__setattr__(obj, name, _decode(value, arrays))
@@ -265,8 +269,8 @@ def load(path) -> Model:
                          f"this jaxvh ({jaxvh.__version__}) reads ({VERSION}); upgrade jaxvh")
     try:
         model = _decode(header["tree"], arrays)
-    except (KeyError, AttributeError, TypeError, ImportError) as err:
-        raise ValueError(f"{path} is a corrupt jaxvh model file: {err}") from None
+    except (KeyError, AttributeError, TypeError, ImportError, ValueError) as err:
+        raise ValueError(f"{path} is a corrupt or incompatible jaxvh model file: {err}") from None
     if not isinstance(model, Model):
         raise ValueError(f"{path} does not hold a jaxvh Model")
     return model

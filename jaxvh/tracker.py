@@ -251,25 +251,30 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     key, k_seed, k_resample, k_noise = jax.random.split(state.key, 4)
 
     c_of = lambda x, w: jnp.exp(-gpdm.sigma2_V(model.gpdm, x) / w)
-    f_old = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(state.particles)
-    c_old = jax.vmap(lambda x: c_of(x, params.w_particle))(state.particles)
-    tracked_scores = jax.vmap(lambda v: jnp.sum(c_old * jax.vmap(lambda f: _ncc(v, f))(f_old)))(V)
+    # When lost, the orientation comes from the training descriptors and the particles
+    # are re-seeded around f^-1 of that view, so f(x_i) and c(x_i) are needed once.
     use_training = state.lost | (tracker.method in ("M1", "M2", "M3"))
-    theta_step = _choose_orientation(tracker, V, tracked_scores, use_training, state.lost,
+    train_step = _choose_orientation(tracker, V, jnp.zeros(V.shape[0]), True, state.lost,
                                      state.theta_step)
-    theta_step = jnp.where(valid, theta_step, state.theta_step)
-    v = V[theta_step]
-
-    seeds, x_in = _seeded(tracker, params, k_seed, v)
+    seeds, _ = _seeded(tracker, params, k_seed, V[train_step])
     reseed = state.lost & valid
     particles = jnp.where(reseed, seeds, state.particles)
     P = tracker.n_particles
     log_w = jnp.where(reseed, -jnp.log(P), state.log_weights)
+    theta_step = train_step
+    if tracker.method in ("M4", "M5"):
+        f = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(particles)
+        c = jax.vmap(lambda x: c_of(x, params.w_particle))(particles)
+        scores = jax.vmap(lambda v: jnp.sum(c * jax.vmap(lambda g: _ncc(v, g))(f)))(V)
+        tracked_step = _choose_orientation(tracker, V, scores, False, state.lost,
+                                           state.theta_step)
+        theta_step = jnp.where(use_training, train_step, tracked_step)
+    theta_step = jnp.where(valid, theta_step, state.theta_step)
+    v = V[theta_step]
+    x_in, _ = rvm.predict(model.inverse_map, v)
 
     if tracker.method in ("M4", "M5"):
-        c = jax.vmap(lambda x: c_of(x, params.w_particle))(particles)
         if tracker.method == "M5":
-            f = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(particles)
             c_in = c_of(x_in, params.w_input)
             r_vh, r_rv = v[nb:], f[:, nb:]
             shrink = (r_vh - r_rv) * (1 - c_in) * c[:, None]

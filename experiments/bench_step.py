@@ -1,0 +1,130 @@
+"""Benchmark: the per-frame tracking step (silhouettes -> joint angles, one jitted call).
+
+Default: a model trained on 300 studio frames of dance_a in a skirt (or `--model`),
+a test subject's silhouettes, 8 cameras at 1024x768, 10 mm voxels, 256 particles,
+4 orientation candidates per azimuth bin; the same for the 4-camera subset, and for
+a batch of sequences stepped together with `jax.vmap`.
+
+    python experiments/bench_step.py [--model FILE] [--repeats 30] [--batch 4] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvh import carve, model as jmodel, synth, tracker
+from jaxvh.cameras import FOUR_OF_EIGHT
+
+
+def median_s(fn, *args, repeats):
+    """Median wall seconds of fn(*args), each call waited for with block_until_ready."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch):
+    tr = tracker.make_tracker(m, rig, grid, method=method, body_height=height,
+                              n_particles=particles)
+    params = tracker.default_params()
+    state = tracker.init(tr, params, jax.random.key(0), frames[0])
+    sil = jnp.asarray(frames[1])
+    t0 = time.perf_counter()
+    jax.block_until_ready(tracker.step_jit(tr, params, state, sil))
+    compile_s = time.perf_counter() - t0
+    # Steady state over distinct frames, in sequence (as a user's loop runs it).
+    sils = [jnp.asarray(f) for f in frames]
+    times = []
+    for k in range(repeats):
+        t0 = time.perf_counter()
+        state, est = tracker.step_jit(tr, params, state, sils[k % len(sils)])
+        jax.block_until_ready(est)
+        times.append(time.perf_counter() - t0)
+    step_ms = 1e3 * float(np.median(times))
+    carve_fn = eqx.filter_jit(carve.carve)
+    observe_fn = eqx.filter_jit(tracker._observe)
+    jax.block_until_ready(carve_fn(tr.plan, sil))
+    jax.block_until_ready(observe_fn(tr, sil))
+    carve_ms = 1e3 * median_s(carve_fn, tr.plan, sil, repeats=repeats)
+    observe_ms = 1e3 * median_s(observe_fn, tr, sil, repeats=repeats)
+    stage_ms = {"carve": carve_ms, "descriptors": observe_ms - carve_ms,
+                "orientation_constraint_filter": step_ms - observe_ms}
+    out = {"step_ms": step_ms, "fps": 1e3 / step_ms, "compile_s": compile_s,
+           "stage_ms": stage_ms}
+    if batch > 1:
+        keys = jax.random.split(jax.random.key(1), batch)
+        states = jax.vmap(lambda k: state._replace(key=k))(keys)
+        sil_b = jnp.stack([sils[k % len(sils)] for k in range(batch)])
+        vstep = eqx.filter_jit(jax.vmap(tracker.step, in_axes=(None, None, 0, 0)))
+        t0 = time.perf_counter()
+        jax.block_until_ready(vstep(tr, params, states, sil_b))
+        out["batch_compile_s"] = time.perf_counter() - t0
+        b_ms = 1e3 * median_s(vstep, tr, params, states, sil_b, repeats=max(3, repeats // 3))
+        out["batch"] = batch
+        out["batch_step_ms"] = b_ms
+        out["batch_fps_per_sequence"] = 1e3 / b_ms
+        out["batch_fps_total"] = 1e3 * batch / b_ms
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", help="a model file from `jaxvh train` (default: train one)")
+    ap.add_argument("--method", default="M5")
+    ap.add_argument("--particles", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+
+    if args.model:
+        m = jmodel.load(args.model)
+    else:
+        train_seq = synth.generate("dance_a", "loose", 8, 300, subject=0, seed=0)
+        m, _ = jmodel.train(train_seq)
+    test = synth.generate("dance_a", "loose", 8, 16, subject=1, seed=0, progress=False)
+    frames = [test.frame_silhouettes(t) for t in range(test.n_frames)]
+    h = float(test.subject.height)
+    r8 = bench_rig(m, test.rig, test.grid, frames, h, args.method, args.particles,
+                   args.repeats, args.batch)
+    four = list(FOUR_OF_EIGHT)
+    r4 = bench_rig(m, test.rig.subset(four), test.grid, [f[four] for f in frames], h,
+                   args.method, args.particles, args.repeats, 1)
+    result = {"device": str(jax.devices()[0]), "method": args.method,
+              "particles": args.particles, "image": f"{test.rig.width}x{test.rig.height}",
+              "grid_voxels": test.grid.n_voxels, "voxel_mm": test.grid.voxel_size * 1e3,
+              "fps_8cam": r8["fps"], "fps_4cam": r4["fps"],
+              "step_ms_8cam": r8["step_ms"], "step_ms_4cam": r4["step_ms"],
+              "compile_s": r8["compile_s"], "compile_s_4cam": r4["compile_s"],
+              "stage_ms": r8["stage_ms"], "stage_ms_4cam": r4["stage_ms"],
+              **{k: v for k, v in r8.items() if k.startswith("batch")}}
+    rows = [("per-frame step, 8 cameras (ms, median)", r8["step_ms"]),
+            ("frames per second, 8 cameras", r8["fps"]),
+            ("per-frame step, 4 cameras (ms, median)", r4["step_ms"]),
+            ("frames per second, 4 cameras", r4["fps"]),
+            ("compile, 8 cameras (s)", r8["compile_s"])]
+    rows += [(f"  stage {k} (ms)", v) for k, v in r8["stage_ms"].items()]
+    if "batch" in r8:
+        rows += [(f"vmapped batch of {r8['batch']}: ms per step", r8["batch_step_ms"]),
+                 ("  frames per second, all sequences", r8["batch_fps_total"])]
+    width = max(len(r[0]) for r in rows)
+    print(f"bench_step on {result['device']}: {args.method}, {args.particles} particles, "
+          f"{result['image']}, {result['grid_voxels']} voxels of {result['voxel_mm']:.0f} mm")
+    for name, value in rows:
+        print(f"{name:<{width}}  {value:10.2f}")
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
