@@ -1,0 +1,415 @@
+"""The paper's Table 1 on the synthetic studio: RMS joint-angle errors of M1-M5.
+
+    python experiments/table1.py [--clips dance=dance_a,exercise=jump,walking=walk]
+        [--subjects 5] [--frames 300] [--seed 0] [--out table1] [--methods M1,...,M5]
+        [--cameras 8,4] [--particles 256] [--params process_noise=0.2,...]
+        [--diagnose-every 10] [--json]
+
+Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
+the training sequence (subject 0, `--frames` frames, 8 cameras) trains one model
+(cached in OUT/models/), then every test subject 1..S (same seed) is rendered once
+with 8 cameras (the 4-camera setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`)
+and tracked with every method and camera count (tracks cached in OUT/tracks/, so
+an interrupted run resumes; delete them to recompute). Errors are means over the
+subjects of each sequence's RMS (and geodesic) error.
+
+Diagnostics, every `--diagnose-every`-th frame of each test sequence, to explain the
+ordering: the phantom volume ratio (visual hull voxels / refined voxels), and the
+errors of the detection chain fed the oracle's inputs (true heading; refined volume
+or visual hull), with the distance of f^-1 of those descriptors to the nearest
+training latent point (the mapping's reach off the training set).
+
+Writes OUT/table1.json (rms_deg[motion][cameras][method], geodesic_deg, heading
+errors, per-subject values, diagnostics, timings, config), OUT/table1.md (ours
+beside the paper's), OUT/fig6_dance_errors.png and OUT/fig7_latent_tracks.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxvh import carve, descriptor, evaluate, model, pca, rvm, synth, tracker
+from jaxvh.cameras import FOUR_OF_EIGHT, studio_rig
+
+METHOD_NAMES = {"M1": "Direct detection", "M2": "D with PCA", "M3": "D with GPDM",
+                "M4": "T with GPDM", "M5": "Proposed method"}
+PAPER = {  # the paper's Table 1, RMS degrees: [cameras][method] = (dance, exercise, walking)
+    "8": {"M1": (6.13, 10.21, 8.52), "M2": (6.34, 12.77, 7.45), "M3": (5.81, 7.69, 6.90),
+          "M4": (5.39, 6.46, 5.09), "M5": (5.04, 5.03, 3.77)},
+    "4": {"M1": (13.77, 13.81, 11.34), "M2": (14.71, 16.7, 8.64), "M3": (6.73, 8.03, 8.42),
+          "M4": (6.37, 6.46, 6.27), "M5": (5.59, 5.54, 4.91)},
+}
+PAPER_MOTIONS = ("dance", "exercise", "walking")
+TIGHT = ("exercise",)
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clips", default="dance=dance_a,exercise=jump,walking=walk",
+                    help="motion=clip pairs; exercise is tight clothing, others loose")
+    ap.add_argument("--subjects", type=int, default=5, help="test subjects 1..S")
+    ap.add_argument("--frames", type=int, default=300, help="frames of every sequence")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("table1"))
+    ap.add_argument("--methods", default="M1,M2,M3,M4,M5")
+    ap.add_argument("--cameras", default="8,4")
+    ap.add_argument("--particles", type=int, default=256)
+    ap.add_argument("--params", default="",
+                    help="tracker hyperparameter overrides, e.g. process_noise=0.2,nu=0.07")
+    ap.add_argument("--diagnose-every", type=int, default=10,
+                    help="diagnostics on every k-th frame (0: none)")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON last")
+    a = ap.parse_args(argv)
+    a.clips = dict(kv.split("=", 1) for kv in a.clips.split(",") if kv)
+    a.methods = [m for m in a.methods.split(",") if m]
+    a.cameras = [int(c) for c in a.cameras.split(",") if c]
+    bad = [m for m in a.methods if m not in tracker.METHODS]
+    if bad or not a.methods:
+        ap.error(f"--methods must name some of {', '.join(tracker.METHODS)}; got {bad}")
+    if not a.cameras or any(c not in synth.CAMERAS for c in a.cameras):
+        ap.error(f"--cameras must be some of {synth.CAMERAS}")
+    if a.subjects < 1 or a.frames < 2 or a.particles < 1 or a.diagnose_every < 0:
+        ap.error("--subjects, --particles >= 1, --frames >= 2, --diagnose-every >= 0")
+    fields = tracker.TrackerParams._fields
+    try:
+        a.params = {k: float(v) for k, v in (kv.split("=") for kv in a.params.split(",") if kv)}
+    except ValueError:
+        ap.error("--params takes name=number pairs")
+    if set(a.params) - set(fields):
+        ap.error(f"--params names must be among {', '.join(fields)}")
+    return a
+
+
+def tracker_params(overrides: dict) -> tracker.TrackerParams:
+    return tracker.default_params()._replace(
+        **{k: jnp.asarray(v, jnp.float32) for k, v in overrides.items()})
+
+
+def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int):
+    """The motion's model from OUT/models/ or trained now; (Model, summary dict)."""
+    stem = out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}"
+    path, info = stem.with_suffix(".npz"), stem.with_suffix(".json")
+    if path.is_file() and info.is_file():
+        return model.load(path), json.loads(info.read_text())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    seq = synth.generate(clip, clothing, 8, frames, 0, seed)
+    m, summary = model.train(seq, model.TrainConfig())
+    summary["render_and_train_s"] = round(time.perf_counter() - start, 2)
+    model.save(m, path)
+    info.write_text(json.dumps(summary, indent=1))
+    return m, summary
+
+
+def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
+    """evaluate.run_sequence, cached in OUT/tracks/TAG.npz."""
+    path = out / "tracks" / f"{tag}.npz"
+    if path.is_file():
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    res = evaluate.run_sequence(tr, params, key, seq)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **res)
+    return res
+
+
+_hull_descriptor = eqx.filter_jit(descriptor.hull_descriptors)
+_dense_count = eqx.filter_jit(lambda p, hull: jnp.sum(carve.to_dense(p, hull)))
+
+
+def _detect(m: model.Model, V):
+    """Descriptors (N, D) -> f^-1 latents (N, d), M3 angles (N, J), M1 angles (N, J)."""
+    X, _ = jax.vmap(lambda v: rvm.predict(m.inverse_map, v))(jnp.asarray(V, jnp.float32))
+    Z, _ = jax.vmap(lambda x: rvm.predict(m.pose_map, x))(X)
+    A3 = jax.vmap(lambda z: pca.inverse(m.pose_pca, z))(Z)
+    A1, _ = jax.vmap(lambda v: rvm.predict(m.direct_map, v))(jnp.asarray(V, jnp.float32))
+    return np.asarray(X), np.asarray(A3), np.asarray(A1)
+
+
+def _nearest(X, ref):
+    """(N, d), (M, d) -> (N,) distance of each row of X to its nearest row of ref."""
+    return np.sqrt(((X[:, None] - ref[None]) ** 2).sum(-1).min(1))
+
+
+def diagnose(m: model.Model, seq, plans: dict, every: int) -> dict:
+    """Oracle-input diagnostics on frames 0, every, 2 every, ... of an 8-camera sequence.
+
+    Per camera count: phantom ratio (hull / refined voxels), and for descriptors of
+    the refined volume and of the hull, both at the TRUE heading: f^-1's distance to
+    the nearest training latent point, and the RMS errors of the M3 chain and of M1
+    fed them. Returns the means (and the training set's own f^-1 gap for scale).
+    """
+    frames = range(0, seq.n_frames, every)
+    H = float(seq.subject.height)
+    theta = -model.heading(seq.root_rotation)
+    true = seq.joint_angles[list(frames)]
+    X_train = np.asarray(m.train_latent)
+    refined_V, refined_n, hull_V, hull_n = [], [], {c: [] for c in plans}, {c: [] for c in plans}
+    for t in tqdm(frames, desc="diagnose", leave=False):
+        vol = seq.refined_volume(t)
+        refined_n.append(vol.sum())
+        refined_V.append(model.volume_descriptor(seq.grid, vol, H, theta[t],
+                                                 m.config.descriptor))
+        sil = seq.frame_silhouettes(t)
+        for c, p in plans.items():
+            s = jnp.asarray(sil if c == 8 else sil[list(FOUR_OF_EIGHT)])
+            d, hull, _ = _hull_descriptor(p, s, jnp.float32(H), jnp.asarray([theta[t]], jnp.float32),
+                                          config=m.config.descriptor)
+            hull_V[c].append(np.asarray(d[0]))
+            hull_n[c].append(int(_dense_count(p, hull)))
+    train_X, _, _ = _detect(m, np.asarray(m.train_descriptors))
+    spacing = np.sqrt(np.sort(((X_train[:, None] - X_train[None]) ** 2).sum(-1), 1)[:, 1])
+    X, A3, A1 = _detect(m, np.stack(refined_V))
+    out = {"frames": len(true), "train_latent_nn_spacing": float(np.median(spacing)),
+           "train_fInv_gap": float(np.median(np.linalg.norm(train_X - X_train, axis=1))),
+           "refined": {"fInv_gap": float(np.median(_nearest(X, X_train))),
+                       "rms_M3_chain": evaluate.rms_deg(A3, true),
+                       "rms_M1": evaluate.rms_deg(A1, true)}}
+    for c in plans:
+        X, A3, A1 = _detect(m, np.stack(hull_V[c]))
+        out[str(c)] = {"phantom_ratio": float(np.mean(np.array(hull_n[c]) / np.array(refined_n))),
+                       "fInv_gap": float(np.median(_nearest(X, X_train))),
+                       "rms_M3_chain": evaluate.rms_deg(A3, true),
+                       "rms_M1": evaluate.rms_deg(A1, true)}
+    return out
+
+
+def _mean_tree(trees):
+    """Mean of a list of same-shaped nested dicts of numbers."""
+    if isinstance(trees[0], dict):
+        return {k: _mean_tree([t[k] for t in trees]) for k in trees[0]}
+    return float(np.mean(trees))
+
+
+def run(args) -> dict:
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    params = tracker_params(args.params)
+    ptag = hashlib.sha1(json.dumps([args.params, args.particles, args.seed, args.frames],
+                                   sort_keys=True).encode()).hexdigest()[:8]
+    result = {"config": {"clips": args.clips, "subjects": args.subjects, "frames": args.frames,
+                         "seed": args.seed, "methods": args.methods, "cameras": args.cameras,
+                         "particles": args.particles,
+                         "params": {k: float(v) for k, v in params._asdict().items()},
+                         "param_overrides": args.params,
+                         "body_height": "the test subject's (given)",
+                         "clothing": {mo: "tight" if mo in TIGHT else "loose"
+                                      for mo in args.clips}},
+              "paper": PAPER, "rms_deg": {}, "geodesic_deg": {}, "heading_error_deg": {},
+              "heading_error_median_deg": {}, "per_subject": {}, "diagnostics": {},
+              "training": {}, "timings": {}}
+    plans: dict[int, carve.CarvePlan] = {}
+    traces = {}   # (motion, cams, subject, method) -> per-frame arrays, for the figures
+    start_all = time.perf_counter()
+    for motion, clip in args.clips.items():
+        clothing = "tight" if motion in TIGHT else "loose"
+        m, summary = trained_model(out, motion, clip, clothing, args.frames, args.seed)
+        result["training"][motion] = summary
+        base = {}
+        for c in args.cameras:
+            if c not in plans:
+                rig = studio_rig(8) if c == 8 else studio_rig(8).subset(FOUR_OF_EIGHT)
+                grid = carve.studio_grid(0.01, synth.GRID_SIZE)
+                plans[c] = tracker.make_tracker(m, rig, grid).plan
+            base[c] = tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
+                                      n_particles=args.particles)
+        per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
+        diags = []
+        timing = {str(c): {meth: {"fps": [], "first_frame_s": []} for meth in args.methods}
+                  for c in args.cameras}
+        for s in tqdm(range(1, args.subjects + 1), desc=f"{motion} subjects"):
+            tags = {(c, meth): f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-{ptag}"
+                    for c in args.cameras for meth in args.methods}
+            diag_path = out / "tracks" / f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-{args.diagnose_every}.json"
+            cached = all((out / "tracks" / f"{t}.npz").is_file() for t in tags.values())
+            seq = None
+            if not cached or (args.diagnose_every and not diag_path.is_file()):
+                seq = synth.generate(clip, clothing, 8, args.frames, s, args.seed)
+            views = {c: (seq if c == 8 else evaluate.camera_subset(seq)) if seq else None
+                     for c in args.cameras}
+            key = jax.random.fold_in(jax.random.PRNGKey(args.seed), s)
+            for (c, meth), tag in tags.items():
+                height = views[c].subject.height if seq else 1.0   # unused when cached
+                tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height))
+                res = track_cached(out, tag, tr, params, key, views[c])
+                traces[motion, c, s, meth] = res
+                per[str(c)][meth].append({
+                    "rms_deg": float(np.sqrt(np.mean(res["rms_deg"] ** 2))),
+                    "geodesic_deg": float(res["geodesic_deg"].mean()),
+                    "heading_error_deg": float(res["heading_error_deg"].mean()),
+                    "heading_error_median_deg": float(np.median(res["heading_error_deg"])),
+                    "valid": float(res["valid"].mean()), "overflow": int(res["overflow"].sum()),
+                    "mean_ess": float(res["ess"].mean())})
+                timing[str(c)][meth]["fps"].append(float(1 / np.median(res["step_s"][1:])))
+                timing[str(c)][meth]["first_frame_s"].append(float(res["step_s"][0]))
+            if args.diagnose_every:
+                if not diag_path.is_file():
+                    d = diagnose(m, seq, {c: plans[c] for c in args.cameras}, args.diagnose_every)
+                    diag_path.write_text(json.dumps(d))
+                diags.append(json.loads(diag_path.read_text()))
+        for key_, table in (("rms_deg", "rms_deg"), ("geodesic_deg", "geodesic_deg"),
+                            ("heading_error_deg", "heading_error_deg"),
+                            ("heading_error_median_deg", "heading_error_median_deg")):
+            result[table][motion] = {c: {meth: float(np.mean([r[key_] for r in rows]))
+                                         for meth, rows in byc.items()}
+                                     for c, byc in per.items()}
+        result["per_subject"][motion] = per
+        result["timings"][motion] = {c: {meth: {k: float(np.median(v)) for k, v in t.items()}
+                                         for meth, t in byc.items()} for c, byc in timing.items()}
+        if diags:
+            result["diagnostics"][motion] = _mean_tree(diags)
+    result["ordering"] = ordering(result["rms_deg"])
+    result["timings"]["total_s"] = round(time.perf_counter() - start_all, 1)
+    (out / "table1.json").write_text(json.dumps(result, indent=1))
+    (out / "table1.md").write_text(markdown(result))
+    figure6(traces, args, out / "fig6_dance_errors.png")
+    figure7(traces, args, out, out / "fig7_latent_tracks.png")
+    return result
+
+
+def ordering(rms: dict) -> dict:
+    """Per cell, whether the paper's ordering holds: M5 lowest, M5 < M4 < M3 < M1."""
+    out = {}
+    for motion, byc in rms.items():
+        for c, row in byc.items():
+            checks = {}
+            if "M5" in row:
+                checks["M5_lowest"] = bool(row["M5"] <= min(row.values()))
+            for a, b in (("M5", "M4"), ("M4", "M3"), ("M3", "M1")):
+                if a in row and b in row:
+                    checks[f"{a}<{b}"] = bool(row[a] < row[b])
+            out[f"{motion}/{c}"] = checks
+    return out
+
+
+def markdown(result: dict) -> str:
+    """Table 1 shaped like the paper's: ours (paper's) per cell, then the geodesic,
+    heading and diagnostic tables."""
+    cfg = result["config"]
+    motions = list(result["rms_deg"])
+    lines = ["# Table 1 on the studio: RMS joint-angle error (degrees), ours (paper)", "",
+             f"{cfg['subjects']} test subjects x {cfg['frames']} frames per motion, seed "
+             f"{cfg['seed']}, {cfg['particles']} particles; clips "
+             + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
+             + f"; tracker params {cfg['params']}.", ""]
+
+    def table(name, values, paper=None, fmt="{:.2f}"):
+        rows = []
+        for c in [str(c) for c in cfg["cameras"]]:
+            rows += [f"| {c} cameras | " + " | ".join(mo.capitalize() for mo in motions) + " |",
+                     "|---|" + "---|" * len(motions)]
+            for meth in cfg["methods"]:
+                cells = []
+                for mo in motions:
+                    cell = fmt.format(values[mo][c][meth])
+                    if paper and mo in PAPER_MOTIONS:
+                        cell += f" ({paper[c][meth][PAPER_MOTIONS.index(mo)]:.2f})"
+                    cells.append(cell)
+                rows.append(f"| {meth}. {METHOD_NAMES[meth]} | " + " | ".join(cells) + " |")
+            rows.append("")
+        return [f"## {name}", ""] + rows
+
+    lines += table("RMS joint-angle error, degrees: ours (paper)", result["rms_deg"], PAPER)
+    lines += table("Mean geodesic joint-rotation error, degrees", result["geodesic_deg"])
+    lines += table("Heading error vs the mocap root, degrees (mean)", result["heading_error_deg"])
+    lines += table("Heading error, degrees (median)", result["heading_error_median_deg"])
+    lines += ["## Paper's ordering per cell", ""]
+    for cell, checks in result["ordering"].items():
+        lines.append(f"- {cell}: " + ", ".join(f"{k} {'yes' if v else 'NO'}"
+                                              for k, v in checks.items()))
+    if result["diagnostics"]:
+        lines += ["", "## Diagnostics (oracle inputs at the true heading, mean over subjects)", "",
+                  "| motion | input | phantom ratio | f^-1 gap | M3 chain RMS | M1 RMS |",
+                  "|---|---|---|---|---|---|"]
+        for mo, d in result["diagnostics"].items():
+            r = d["refined"]
+            lines.append(f"| {mo} | refined volume | 1.00 | {r['fInv_gap']:.3f} | "
+                         f"{r['rms_M3_chain']:.2f} | {r['rms_M1']:.2f} |")
+            for c in [str(c) for c in cfg["cameras"]]:
+                h = d[c]
+                lines.append(f"| {mo} | {c}-camera hull | {h['phantom_ratio']:.2f} | "
+                             f"{h['fInv_gap']:.3f} | {h['rms_M3_chain']:.2f} | {h['rms_M1']:.2f} |")
+        lines += ["", "f^-1 gap: median distance of f^-1(descriptor) to the nearest training "
+                  "latent point (training latent nearest-neighbour spacing: "
+                  + ", ".join(f"{mo} {d['train_latent_nn_spacing']:.3f}"
+                              for mo, d in result["diagnostics"].items()) + ")."]
+    lines += ["", f"Total wall time {result['timings']['total_s']:.0f} s.", ""]
+    return "\n".join(lines)
+
+
+def _dance(args):
+    return "dance" if "dance" in args.clips else next(iter(args.clips))
+
+
+def figure6(traces, args, path):
+    """Per-frame RMS error of one dance sequence, M3 vs M5 (paper Fig. 6), per camera count."""
+    motion = _dance(args)
+    methods = [m for m in ("M3", "M5") if m in args.methods] or args.methods[:1]
+    fig, axes = plt.subplots(len(args.cameras), 1, figsize=(9, 3 * len(args.cameras)),
+                             squeeze=False)
+    for ax, c in zip(axes[:, 0], args.cameras):
+        for meth in methods:
+            err = traces[motion, c, 1, meth]["rms_deg"]
+            ax.plot(err, label=f"{meth} ({np.sqrt(np.mean(err ** 2)):.2f} deg RMS)")
+        ax.set_xlabel("frame")
+        ax.set_ylabel("RMS error, deg")
+        ax.set_title(f"{motion} ({args.clips[motion]}), subject 1, {c} cameras")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def figure7(traces, args, out, path):
+    """First 3 latent dimensions: training latent points, f^-1 of the input hulls (M3's
+    latent) and the M5 track (paper Fig. 7), for subjects 1 and 2 of the dance."""
+    motion = _dance(args)
+    clothing = "tight" if motion in TIGHT else "loose"
+    m = model.load(out / "models" / f"{motion}-{args.clips[motion]}-{clothing}-f{args.frames}"
+                   f"-seed{args.seed}.npz")
+    X = np.asarray(m.train_latent)
+    c = args.cameras[0]
+    subjects = list(range(1, min(args.subjects, 2) + 1))
+    fig = plt.figure(figsize=(6 * len(subjects), 5.5))
+    for i, s in enumerate(subjects):
+        ax = fig.add_subplot(1, len(subjects), i + 1, projection="3d")
+        ax.plot(*X[:, :3].T, ".", color="tab:green", ms=3, label="training refined volumes")
+        for meth, colour, label in (("M3", "tab:blue", "f^-1 of input hulls"),
+                                    ("M5", "tab:red", "M5 track")):
+            if (motion, c, s, meth) in traces:
+                ax.plot(*traces[motion, c, s, meth]["latent"][:, :3].T, "-", color=colour,
+                        lw=1, label=label)
+        ax.set_title(f"{motion} subject {s}, {c} cameras")
+        ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    """Entry point for `jaxvh table1` and `python experiments/table1.py`."""
+    args = parse_args(argv)
+    result = run(args)
+    print((args.out / "table1.md").read_text())
+    if args.json:
+        print(json.dumps({k: result[k] for k in ("rms_deg", "geodesic_deg", "ordering")}))
+    return result
+
+
+if __name__ == "__main__":
+    main()
