@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from jaxvh import cameras, carve
+from jaxvh import cameras, carve, model, synth
 
 
 @pytest.fixture
@@ -19,3 +19,11 @@ def grid():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def trained():
+    """A small walking model (60 frames in a skirt): (sequence, Model, summary)."""
+    seq = synth.generate("walk", "loose", 8, 60, subject=0, seed=0, progress=False)
+    m, summary = model.train(seq, model.TrainConfig(gpdm_steps=60), progress=False)
+    return seq, m, summary

@@ -9,13 +9,6 @@ import pytest
 from jaxvh import gpdm, model, rvm, synth
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    seq = synth.generate("walk", "loose", 8, 60, subject=0, seed=0, progress=False)
-    m, summary = model.train(seq, model.TrainConfig(gpdm_steps=60), progress=False)
-    return seq, m, summary
-
-
 def test_training_descriptors_are_normalised_and_smooth_in_time():
     seq = synth.generate("walk", "tight", 8, 4, subject=1, seed=3, progress=False)
     V = model.training_descriptors(seq, progress=False)

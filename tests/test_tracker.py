@@ -1,0 +1,99 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from jaxvh import synth, tracker
+
+
+@pytest.fixture(scope="module")
+def test_seq():
+    return synth.generate("walk", "loose", 8, 24, subject=2, seed=0, progress=False)
+
+
+def _run(tr, params, seq, frames, key=0):
+    state = tracker.init(tr, params, jax.random.key(key), frames[0])
+    out = []
+    for f in frames:
+        state, est = tracker.step_jit(tr, params, state, jnp.asarray(f))
+        out.append(est)
+    return jax.tree.map(lambda *a: np.stack(a), *out)
+
+
+@pytest.mark.parametrize("method", tracker.METHODS)
+def test_every_method_tracks_without_nan_and_finds_the_heading(method, trained, test_seq):
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method=method,
+                              body_height=test_seq.subject.height, n_particles=64)
+    frames = [test_seq.frame_silhouettes(t) for t in range(test_seq.n_frames)]
+    est = _run(tr, tracker.default_params(), test_seq, frames)
+    assert np.all(np.isfinite(est.joint_angles)) and est.valid.all()
+    # Oracle: the mocap root's heading; the estimate is -theta.
+    from jaxvh.model import heading
+    err = np.degrees(np.abs((-est.theta - heading(test_seq.root_rotation) + np.pi)
+                            % (2 * np.pi) - np.pi))
+    assert np.median(err) < 30
+    rms = np.sqrt(np.mean((est.joint_angles - test_seq.joint_angles) ** 2))
+    assert rms < 2 * np.std(test_seq.joint_angles, axis=0).mean() + 5
+
+
+def test_empty_frame_mid_sequence_is_survived_and_recovered(trained, test_seq):
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                              body_height=test_seq.subject.height, n_particles=64)
+    frames = [test_seq.frame_silhouettes(t) for t in range(test_seq.n_frames)]
+    gap = 12
+    broken = list(frames)
+    broken[gap] = np.zeros_like(frames[gap])
+    good = _run(tr, tracker.default_params(), test_seq, frames)
+    bad = _run(tr, tracker.default_params(), test_seq, broken)
+    assert np.all(np.isfinite(bad.joint_angles)) and np.all(np.isfinite(bad.latent))
+    assert not bad.valid[gap] and bad.valid[gap + 1:].all()
+    err = lambda e: np.sqrt(np.mean((e.joint_angles - test_seq.joint_angles) ** 2, axis=1))
+    # Within three frames of the gap the error is back near that of the unbroken track.
+    assert err(bad)[gap + 3:].mean() < err(good)[gap + 3:].mean() + 3.0
+
+
+def test_scan_over_packed_sequence_equals_python_loop(trained, test_seq):
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                              body_height=test_seq.subject.height, n_particles=32)
+    params = tracker.default_params()
+    frames = [test_seq.frame_silhouettes(t) for t in range(6)]
+    loop = _run(tr, params, test_seq, frames)
+    state = tracker.init(tr, params, jax.random.key(0), frames[0])
+    _, scan = tracker.track_jit(tr, params, state, jnp.asarray(test_seq.packed_silhouettes[:6]))
+    np.testing.assert_allclose(np.asarray(scan.joint_angles), loop.joint_angles, atol=1e-3)
+
+
+def test_step_gradient_in_hyperparameters_matches_finite_differences(trained, test_seq):
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                              body_height=test_seq.subject.height, n_particles=32)
+    base = tracker.default_params()._replace(ess_threshold=jnp.float32(0.0))  # no resampling
+    frames = jnp.asarray(test_seq.packed_silhouettes[:3])
+    state = tracker.init(tr, base, jax.random.key(0), test_seq.frame_silhouettes(0))
+    truth = jnp.asarray(test_seq.joint_angles[:3])
+
+    def loss(log_nu, log_noise):
+        p = base._replace(nu=jnp.exp(log_nu), process_noise=jnp.exp(log_noise))
+        _, est = tracker.track(tr, p, state, frames)
+        return jnp.mean((est.joint_angles - truth) ** 2)
+
+    args = (jnp.log(base.nu), jnp.log(base.process_noise))
+    g = jax.grad(loss, argnums=(0, 1))(*args)
+    assert all(np.isfinite(float(x)) for x in g) and any(abs(float(x)) > 0 for x in g)
+    check_grads(loss, args, order=1, modes=("rev",), eps=1e-2, atol=0.05, rtol=0.05)
+
+
+def test_bad_tracker_settings_are_rejected(trained, test_seq):
+    _, m, _ = trained
+    with pytest.raises(ValueError, match="method"):
+        tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M9")
+    with pytest.raises(ValueError, match="body_height"):
+        tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=17.0)
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, n_particles=8)
+    with pytest.raises(ValueError, match="shape"):
+        tracker.init(tr, tracker.default_params(), jax.random.key(0),
+                     np.zeros((4, 768, 1024), bool))
