@@ -21,89 +21,29 @@ def main() -> None:
 @app.command()
 def demo(
     out: Path = typer.Option(Path("jaxvh-demo"), help="folder for the figures and results"),
+    motion: str = typer.Option("dance_a", help="the motion clip (a DeepMimic name or path)"),
     cameras: int = typer.Option(8, help="8, or 4 for the paper's 4-camera subset"),
-    quick: bool = typer.Option(False, help="small images and a coarse grid (for CI)"),
-    repeats: int = typer.Option(20, help="timed repetitions of the per-frame front end"),
+    quick: bool = typer.Option(False, help="tiny sizes (a smoke test, as CI runs it)"),
+    seed: int = typer.Option(0, help="seed of the subjects and the particle filter"),
 ) -> None:
-    """Run the geometric front end on an analytic body in a skirt and write figures.
-
-    Until the tracking stage lands, the demo renders a body-sized analytic scene
-    with the studio rig, carves its visual hull, computes its descriptor, prints
-    the phantom-volume ratio and the per-frame time, and saves figures to OUT.
-    """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from tqdm import tqdm
-
-    from jaxvh import analytic, carve, descriptor, figures
-    from jaxvh import cameras as cams
+    """Render a dance in a skirt, train, track with M1-M5, print errors and fps, save figures."""
+    from jaxvh import demo as demo_run
 
     if cameras not in (4, 8):
         raise typer.BadParameter("--cameras must be 8 or 4")
-    out.mkdir(parents=True, exist_ok=True)
-    steps = tqdm(total=5, desc="demo", unit="step")
-    rig = (cams.studio_rig(8, width=256, height=192, focal_px=190.0) if quick
-           else cams.studio_rig(8))
-    if cameras == 4:
-        rig = rig.subset(cams.FOUR_OF_EIGHT)
-    grid = carve.studio_grid(voxel_size=0.025 if quick else 0.01)
-    body_height = 1.7
-    scene = analytic.body_scene(skirt=True, height=body_height)
-    steps.set_postfix_str("rendering silhouettes")
-    sil = analytic.silhouettes(rig, scene)
-    steps.update()
-
-    steps.set_postfix_str("compiling")
-    p = carve.plan(rig, grid)
-    front_end = jax.jit(lambda pl, s: descriptor.hull_descriptors(
-        pl, s, body_height, jnp.zeros(1)))
-    t0 = time.perf_counter()
-    desc, hull, axis = jax.block_until_ready(front_end(p, jnp.asarray(sil)))
-    compile_s = time.perf_counter() - t0
-    carve.check_overflow(p, hull)
-    steps.update()
-
-    steps.set_postfix_str("timing")
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(front_end(p, jnp.asarray(sil)))
-        times.append(time.perf_counter() - t0)
-    ms = 1e3 * float(np.median(times))
-    steps.update()
-
-    steps.set_postfix_str("refined volume")
-    hull_dense = np.asarray(carve.to_dense(p, hull))
-    refined = analytic.inside(grid.centres(), scene)
-    steps.update()
-
-    steps.set_postfix_str("figures")
-    figures.silhouettes(sil, out / "silhouettes.png")
-    figures.hull_vs_refined(grid, refined, hull_dense, out / "hull_vs_refined.png",
-                            np.asarray(axis))
-    figures.descriptor_bars(np.asarray(desc[0]), out / "descriptor.png")
-    steps.update()
-    steps.close()
-
-    contained = float((hull_dense & refined).sum() / max(refined.sum(), 1))
-    result = {
-        "cameras": rig.n_cameras, "image": f"{rig.width}x{rig.height}",
-        "voxel_mm": grid.voxel_size * 1e3, "grid_voxels": grid.n_voxels,
-        "hull_voxels": int(hull_dense.sum()), "refined_voxels": int(refined.sum()),
-        "phantom_ratio": float(hull_dense.sum() / max(refined.sum(), 1)),
-        "refined_inside_hull": contained,
-        "reference_axis_m": [float(a) for a in axis],
-        "front_end_ms": ms, "compile_s": compile_s,
-    }
-    (out / "result.json").write_text(json.dumps(result, indent=1))
-    typer.echo(f"{rig.n_cameras} cameras at {rig.width}x{rig.height}, "
-               f"{grid.n_voxels} voxels of {grid.voxel_size * 1e3:.0f} mm")
-    typer.echo(f"visual hull / refined volume: {result['phantom_ratio']:.2f} "
-               f"(refined voxels inside the hull: {100 * contained:.1f} %)")
-    typer.echo(f"front end (carve + surface + descriptor): {ms:.1f} ms per frame "
-               f"({1e3 / ms:.0f} fps), compile {compile_s:.1f} s")
-    typer.echo(f"figures and result.json in {out}/")
+    sizes = (dict(train_frames=40, test_frames=12, gpdm_steps=40, particles=64) if quick
+             else dict(train_frames=300, test_frames=150, gpdm_steps=200, particles=256))
+    result = demo_run.run(out, motion=motion, cameras=cameras, seed=seed, **sizes)
+    typer.echo(f"\n{result['motion']} in a skirt, {cameras} cameras: trained on "
+               f"{result['train_frames']} frames of subject 0 in "
+               f"{result['training']['seconds']:.0f} s, tracked {result['test_frames']} "
+               f"frames of subject 1")
+    typer.echo(f"{'method':<8}{'RMS deg':>9}{'geodesic':>10}{'heading':>9}{'fps':>7}"
+               f"{'compile s':>11}")
+    for method, r in result["methods"].items():
+        typer.echo(f"{method:<8}{r['rms_deg']:>9.2f}{r['geodesic_deg']:>10.2f}"
+                   f"{r['heading_error_deg']:>9.1f}{r['fps']:>7.1f}{r['compile_s']:>11.1f}")
+    typer.echo(f"figures, model and result.json in {out}/")
 
 
 @app.command()

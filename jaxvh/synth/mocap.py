@@ -295,3 +295,18 @@ def joint_angles(pose: Pose) -> np.ndarray:
             s += 1
     return np.degrees(np.concatenate(cols, 1))
 
+
+
+def local_rotations(angles):
+    """Inverse of `joint_angles`: (T, 28) degrees -> rotations (T, 8, 4) wxyz and hinges
+    (T, 4) rad, in the clip's frame and joint order (as `Pose` holds them)."""
+    angles = np.radians(np.asarray(angles, np.float64))
+    spherical, hinges, col = [], [], 0
+    for j in CLIP_ORDER:
+        if j in HINGES:
+            hinges.append(angles[:, col])
+            col += 1
+        else:
+            spherical.append(angles[:, col:col + 3] @ Y_UP_TO_Z_UP)   # z-up -> clip axes
+            col += 3
+    return qexp(np.stack(spherical, 1)), np.stack(hinges, 1)
