@@ -93,6 +93,72 @@ def train(
 
 
 @app.command()
+def track(
+    sequence: Path = typer.Argument(..., help="a sequence written by `jaxvh synth`"),
+    model_file: Path = typer.Option(..., "--model", help="a model written by `jaxvh train`"),
+    method: str = typer.Option("M5", help="M1 ... M5 (see README)"),
+    cameras: int = typer.Option(0, help="4: track with the paper's 4-camera subset "
+                                        "(0: every camera of the sequence)"),
+    particles: int = typer.Option(256, help="particles (M4, M5)"),
+    body_height: float = typer.Option(0.0, help="subject height m (0: estimate it from "
+                                                "the visual hulls of the first frames)"),
+    seed: int = typer.Option(0, help="seed of the particle filter"),
+    out: Path = typer.Option(Path("track.npz"), help="output: per-frame results (.npz)"),
+) -> None:
+    """Track a sequence: per-frame joint angles and orientation (and errors vs ground truth)."""
+    import jax
+    import numpy as np
+
+    from jaxvh import evaluate, model, synth as studio, tracker
+
+    seq = studio.load(sequence)
+    if cameras == 4:
+        seq = evaluate.camera_subset(seq)
+    elif cameras not in (0, seq.rig.n_cameras):
+        raise typer.BadParameter(f"--cameras must be 0 or 4 for this {seq.rig.n_cameras}-camera "
+                                 "sequence")
+    m = model.load(model_file)
+    tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles)
+    if body_height > 0:
+        tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method,
+                                  n_particles=particles, body_height=body_height)
+    else:
+        first = [seq.frame_silhouettes(t) for t in range(min(10, seq.n_frames))]
+        height = tracker.estimate_body_height(tr, first)
+        typer.echo(f"estimated body height {height:.3f} m from the visual hull")
+        tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method,
+                                  n_particles=particles, body_height=height)
+    r = evaluate.run_sequence(tr, tracker.default_params(), jax.random.key(seed), seq)
+    np.savez_compressed(out, joint_names=np.array(m.joint_names),
+                        **{k: np.asarray(v) for k, v in r.items()})
+    fps = 1.0 / np.median(r["step_s"][1:]) if len(r["step_s"]) > 1 else float("nan")
+    typer.echo(f"{method}: {seq.n_frames} frames at {fps:.1f} fps -> {out}")
+    if "rms_deg" in r:
+        typer.echo(f"RMS joint-angle error {evaluate.rms_deg(r['joint_angles'], seq.joint_angles):.2f}"
+                   f" deg, geodesic {np.mean(r['geodesic_deg']):.2f} deg, median heading error "
+                   f"{np.median(r['heading_error_deg']):.1f} deg")
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True,
+                                "help_option_names": []})
+def table1(ctx: typer.Context) -> None:
+    """The paper's Table 1 on the studio (runs experiments/table1.py; its --help lists the
+    options: --clips, --subjects, --frames, --seed, --out, --methods, --cameras, ...)."""
+    import importlib.util
+
+    import jaxvh
+
+    script = Path(jaxvh.__file__).resolve().parent.parent / "experiments" / "table1.py"
+    if not script.is_file():
+        raise typer.BadParameter(f"{script} is missing: `jaxvh table1` runs from a clone of "
+                                 "the repository (pip install -e .)")
+    spec = importlib.util.spec_from_file_location("jaxvh_table1", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(list(ctx.args))
+
+
+@app.command()
 def version() -> None:
     """Print the jaxvh version."""
     from jaxvh import __version__
