@@ -63,6 +63,8 @@ def parse_args(argv):
     ap.add_argument("--clips", default="dance=dance_a,exercise=jump,walking=walk",
                     help="motion=clip pairs; exercise is tight clothing, others loose")
     ap.add_argument("--subjects", type=int, default=5, help="test subjects 1..S")
+    ap.add_argument("--first-subject", type=int, default=1,
+                    help="subjects FIRST..FIRST+S-1 (e.g. 6 for validation subjects)")
     ap.add_argument("--frames", type=int, default=300, help="frames of every sequence")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("table1"))
@@ -83,7 +85,7 @@ def parse_args(argv):
         ap.error(f"--methods must name some of {', '.join(tracker.METHODS)}; got {bad}")
     if not a.cameras or any(c not in synth.CAMERAS for c in a.cameras):
         ap.error(f"--cameras must be some of {synth.CAMERAS}")
-    if a.subjects < 1 or a.frames < 2 or a.particles < 1 or a.diagnose_every < 0:
+    if a.subjects < 1 or a.first_subject < 1 or a.frames < 2 or a.particles < 1 or a.diagnose_every < 0:
         ap.error("--subjects, --particles >= 1, --frames >= 2, --diagnose-every >= 0")
     fields = tracker.TrackerParams._fields
     try:
@@ -200,12 +202,17 @@ def run(args) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     params = tracker_params(args.params)
-    ptag = hashlib.sha1(json.dumps([args.params, args.particles, args.seed, args.frames],
-                                   sort_keys=True).encode()).hexdigest()[:8]
-    result = {"config": {"clips": args.clips, "subjects": args.subjects, "frames": args.frames,
+    # Tracks are cached under a tag of what they depend on: the detection methods
+    # (M1-M3) use neither the particles nor the hyperparameters.
+    tag_of = {meth: hashlib.sha1(json.dumps(
+        [args.seed, args.frames] + ([args.params, args.particles] if meth in ("M4", "M5")
+                                    else []), sort_keys=True).encode()).hexdigest()[:8]
+        for meth in args.methods}
+    result = {"config": {"clips": args.clips, "subjects": args.subjects,
+                         "first_subject": args.first_subject, "frames": args.frames,
                          "seed": args.seed, "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles,
-                         "params": {k: float(v) for k, v in params._asdict().items()},
+                         "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
                          "body_height": "the test subject's (given)",
                          "clothing": {mo: "tight" if mo in TIGHT else "loose"
@@ -232,8 +239,9 @@ def run(args) -> dict:
         diags = []
         timing = {str(c): {meth: {"fps": [], "first_frame_s": []} for meth in args.methods}
                   for c in args.cameras}
-        for s in tqdm(range(1, args.subjects + 1), desc=f"{motion} subjects"):
-            tags = {(c, meth): f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-{ptag}"
+        subjects = range(args.first_subject, args.first_subject + args.subjects)
+        for s in tqdm(subjects, desc=f"{motion} subjects"):
+            tags = {(c, meth): f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-{tag_of[meth]}"
                     for c in args.cameras for meth in args.methods}
             diag_path = out / "tracks" / f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-{args.diagnose_every}.json"
             cached = all((out / "tracks" / f"{t}.npz").is_file() for t in tags.values())
@@ -302,11 +310,13 @@ def markdown(result: dict) -> str:
     heading and diagnostic tables."""
     cfg = result["config"]
     motions = list(result["rms_deg"])
+    first, last = cfg["first_subject"], cfg["first_subject"] + cfg["subjects"] - 1
     lines = ["# Table 1 on the studio: RMS joint-angle error (degrees), ours (paper)", "",
-             f"{cfg['subjects']} test subjects x {cfg['frames']} frames per motion, seed "
+             f"Subjects {first}..{last} x {cfg['frames']} frames per motion, seed "
              f"{cfg['seed']}, {cfg['particles']} particles; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
-             + f"; tracker params {cfg['params']}.", ""]
+             + f"; tracker params {cfg['params']} (overrides: {cfg['param_overrides'] or 'none'}).",
+             ""]
 
     def table(name, values, paper=None, fmt="{:.2f}"):
         rows = []
@@ -364,11 +374,12 @@ def figure6(traces, args, path):
                              squeeze=False)
     for ax, c in zip(axes[:, 0], args.cameras):
         for meth in methods:
-            err = traces[motion, c, 1, meth]["rms_deg"]
+            err = traces[motion, c, args.first_subject, meth]["rms_deg"]
             ax.plot(err, label=f"{meth} ({np.sqrt(np.mean(err ** 2)):.2f} deg RMS)")
         ax.set_xlabel("frame")
         ax.set_ylabel("RMS error, deg")
-        ax.set_title(f"{motion} ({args.clips[motion]}), subject 1, {c} cameras")
+        ax.set_title(f"{motion} ({args.clips[motion]}), subject {args.first_subject}, "
+                     f"{c} cameras")
         ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -384,7 +395,7 @@ def figure7(traces, args, out, path):
                    f"-seed{args.seed}.npz")
     X = np.asarray(m.train_latent)
     c = args.cameras[0]
-    subjects = list(range(1, min(args.subjects, 2) + 1))
+    subjects = list(range(args.first_subject, args.first_subject + min(args.subjects, 2)))
     fig = plt.figure(figsize=(6 * len(subjects), 5.5))
     for i, s in enumerate(subjects):
         ax = fig.add_subplot(1, len(subjects), i + 1, projection="3d")
