@@ -154,7 +154,8 @@ def diagnose(m: model.Model, seq, plans: dict, every: int) -> dict:
     Per camera count: phantom ratio (hull / refined voxels), and for descriptors of
     the refined volume and of the hull, both at the TRUE heading: f^-1's distance to
     the nearest training latent point, and the RMS errors of the M3 chain and of M1
-    fed them. Returns the means (and the training set's own f^-1 gap for scale).
+    fed them. Returns the means, the training set's own f^-1 gap for scale, and the
+    RMS error of the true poses projected on the pose PCA (the floor of M2-M5).
     """
     frames = range(0, seq.n_frames, every)
     H = float(seq.subject.height)
@@ -177,7 +178,11 @@ def diagnose(m: model.Model, seq, plans: dict, every: int) -> dict:
     train_X, _, _ = _detect(m, np.asarray(m.train_descriptors))
     spacing = np.sqrt(np.sort(((X_train[:, None] - X_train[None]) ** 2).sum(-1), 1)[:, 1])
     X, A3, A1 = _detect(m, np.stack(refined_V))
+    pose = m.pose_pca
+    recon = np.asarray(jax.vmap(lambda a: pca.inverse(pose, pca.transform(pose, a)))(
+        jnp.asarray(true, jnp.float32)))
     out = {"frames": len(true), "train_latent_nn_spacing": float(np.median(spacing)),
+           "pose_pca_floor_rms": evaluate.rms_deg(recon, true),
            "train_fInv_gap": float(np.median(np.linalg.norm(train_X - X_train, axis=1))),
            "refined": {"fInv_gap": float(np.median(_nearest(X, X_train))),
                        "rms_M3_chain": evaluate.rms_deg(A3, true),
@@ -354,6 +359,10 @@ def markdown(result: dict) -> str:
                 h = d[c]
                 lines.append(f"| {mo} | {c}-camera hull | {h['phantom_ratio']:.2f} | "
                              f"{h['fInv_gap']:.3f} | {h['rms_M3_chain']:.2f} | {h['rms_M1']:.2f} |")
+        lines += ["", "Pose PCA floor (RMS of the true test poses projected on the pose "
+                  "eigenspace, a bound for M2-M5 but not M1): "
+                  + ", ".join(f"{mo} {d['pose_pca_floor_rms']:.2f}"
+                              for mo, d in result["diagnostics"].items()) + " deg."]
         lines += ["", "f^-1 gap: median distance of f^-1(descriptor) to the nearest training "
                   "latent point (training latent nearest-neighbour spacing: "
                   + ", ".join(f"{mo} {d['train_latent_nn_spacing']:.3f}"
