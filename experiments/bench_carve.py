@@ -12,12 +12,12 @@ every camera and looked up in its silhouette.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import median_seconds, report
 
 from jaxvh import analytic, cameras, carve, descriptor
 
@@ -37,22 +37,12 @@ def numpy_dense_carve(K, R, t, sil, centres):
     return occ
 
 
-def time_call(fn, *args, repeats):
-    """Median seconds of fn(*args) over `repeats` calls, after block_until_ready."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-
 def bench_rig(rig, grid, sil, body_height, repeats):
     p = carve.plan(rig, grid)
     step = jax.jit(lambda pl, s: descriptor.hull_descriptors(pl, s, body_height, jnp.zeros(1)))
     sil_j = jnp.asarray(sil)
     t0 = time.perf_counter()
-    desc, hull, _ = jax.block_until_ready(step(p, sil_j))
+    _desc, hull, _ = jax.block_until_ready(step(p, sil_j))
     compile_s = time.perf_counter() - t0
     carve.check_overflow(p, hull)
     # Stages timed one by one on the previous stage's output.
@@ -67,8 +57,8 @@ def bench_rig(rig, grid, sil, body_height, repeats):
     stage_ms = {}
     for name, (fn, args) in stages.items():
         jax.block_until_ready(fn(*args))
-        stage_ms[name] = 1e3 * time_call(fn, *args, repeats=repeats)
-    total = 1e3 * time_call(step, p, sil_j, repeats=repeats)
+        stage_ms[name] = 1e3 * median_seconds(fn, *args, repeats=repeats)
+    total = 1e3 * median_seconds(step, p, sil_j, repeats=repeats)
     return {"ms": total, "compile_s": compile_s, "stage_ms": stage_ms,
             "partial_cells": int(hull.n_partial), "boundary_cells": int(hull.n_boundary),
             "occupied": int(np.asarray(carve.to_dense(p, hull)).sum()), "plan": p, "hull": hull}
@@ -124,14 +114,8 @@ def main():
             ("speed-up vs NumPy", result["speedup_vs_numpy"])]
     rows += [(f"  8 cam stage {k} (ms)", v) for k, v in r8["stage_ms"].items()]
     rows += [(f"  4 cam stage {k} (ms)", v) for k, v in r4["stage_ms"].items()]
-    width = max(len(r[0]) for r in rows)
-    print(f"bench_carve on {result['device']}: {result['image']}, "
-          f"{grid.n_voxels} voxels of {grid.voxel_size * 1e3:.0f} mm")
-    for name, value in rows:
-        print(f"{name:<{width}}  {value:10.2f}")
-    if args.json:
-        print(json.dumps(result))
-
+    report(f"bench_carve on {result['device']}: {result['image']}, "
+           f"{grid.n_voxels} voxels of {grid.voxel_size * 1e3:.0f} mm", rows, result, args.json)
 
 if __name__ == "__main__":
     main()

@@ -11,26 +11,17 @@ a batch of sequences stepped together with `jax.vmap`.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import median_seconds, report
 
-from jaxvh import carve, model as jmodel, synth, tracker
+from jaxvh import carve, synth, tracker
+from jaxvh import model as jmodel
 from jaxvh.cameras import FOUR_OF_EIGHT
-
-
-def median_s(fn, *args, repeats):
-    """Median wall seconds of fn(*args), each call waited for with block_until_ready."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch):
@@ -55,8 +46,8 @@ def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch):
     observe_fn = eqx.filter_jit(tracker._observe)
     jax.block_until_ready(carve_fn(tr.plan, sil))
     jax.block_until_ready(observe_fn(tr, sil))
-    carve_ms = 1e3 * median_s(carve_fn, tr.plan, sil, repeats=repeats)
-    observe_ms = 1e3 * median_s(observe_fn, tr, sil, repeats=repeats)
+    carve_ms = 1e3 * median_seconds(carve_fn, tr.plan, sil, repeats=repeats)
+    observe_ms = 1e3 * median_seconds(observe_fn, tr, sil, repeats=repeats)
     stage_ms = {"carve": carve_ms, "descriptors": observe_ms - carve_ms,
                 "orientation_constraint_filter": step_ms - observe_ms}
     out = {"step_ms": step_ms, "fps": 1e3 / step_ms, "compile_s": compile_s,
@@ -69,7 +60,7 @@ def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch):
         t0 = time.perf_counter()
         jax.block_until_ready(vstep(tr, params, states, sil_b))
         out["batch_compile_s"] = time.perf_counter() - t0
-        b_ms = 1e3 * median_s(vstep, tr, params, states, sil_b, repeats=max(3, repeats // 3))
+        b_ms = 1e3 * median_seconds(vstep, tr, params, states, sil_b, repeats=max(3, repeats // 3))
         out["batch"] = batch
         out["batch_step_ms"] = b_ms
         out["batch_fps_per_sequence"] = 1e3 / b_ms
@@ -117,14 +108,9 @@ def main():
     if "batch" in r8:
         rows += [(f"vmapped batch of {r8['batch']}: ms per step", r8["batch_step_ms"]),
                  ("  frames per second, all sequences", r8["batch_fps_total"])]
-    width = max(len(r[0]) for r in rows)
-    print(f"bench_step on {result['device']}: {args.method}, {args.particles} particles, "
-          f"{result['image']}, {result['grid_voxels']} voxels of {result['voxel_mm']:.0f} mm")
-    for name, value in rows:
-        print(f"{name:<{width}}  {value:10.2f}")
-    if args.json:
-        print(json.dumps(result))
-
+    report(f"bench_step on {result['device']}: {args.method}, {args.particles} particles, "
+           f"{result['image']}, {result['grid_voxels']} voxels of {result['voxel_mm']:.0f} mm",
+           rows, result, args.json)
 
 if __name__ == "__main__":
     main()

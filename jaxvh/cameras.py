@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxvh.fileformat import check_header
+
 N_DIST = 5  # OpenCV's (k1, k2, p1, p2, k3)
 
 
@@ -46,7 +48,7 @@ class Rig(eqx.Module):
         """(C, 3) camera centres in world metres, -R^T t."""
         return -np.einsum("cji,cj->ci", np.asarray(self.R), np.asarray(self.t))
 
-    def subset(self, indices) -> "Rig":
+    def subset(self, indices) -> Rig:
         """The rig made of the cameras at `indices` (in that order)."""
         idx = np.asarray(indices, dtype=int)
         if idx.ndim != 1 or idx.size == 0 or idx.min() < 0 or idx.max() >= self.n_cameras:
@@ -182,11 +184,7 @@ def load_json(path) -> Rig:
         data = json.loads(Path(path).read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{path} is not a JSON rig file: {err}") from None
-    if not isinstance(data, dict) or data.get("format") != "jaxvh-rig":
-        raise ValueError(f"{path} is not a jaxvh rig file (no 'format': 'jaxvh-rig')")
-    if data.get("version", 0) > 1:
-        raise ValueError(f"{path} has rig format version {data['version']}; "
-                         "this jaxvh reads version 1")
+    check_header(data, path, "jaxvh-rig", 1, "rig")
     cams = data["cameras"]
     stack = lambda k: np.array([c[k] for c in cams], np.float64)
     return make_rig(stack("K"), stack("R"), stack("t"), stack("dist"),

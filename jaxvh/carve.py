@@ -82,7 +82,7 @@ class Grid:
 
 def studio_grid(voxel_size: float = 0.01, size=(2.0, 2.0, 2.0)) -> Grid:
     """The capture area: a box of `size` metres centred on the origin, on the floor."""
-    shape = tuple(int(round(s / voxel_size)) for s in size)
+    shape = tuple(round(s / voxel_size) for s in size)
     return Grid((-size[0] / 2, -size[1] / 2, 0.0), voxel_size, shape)
 
 
@@ -100,18 +100,18 @@ class CarvePlan(eqx.Module):
     """
 
     rig: Rig
-    tests: "_CellTests"
+    tests: _CellTests
     grid: Grid = eqx.field(static=True)
     block: int = eqx.field(static=True)
     max_partial: int = eqx.field(static=True)
     max_boundary: int = eqx.field(static=True)
     outside: str = eqx.field(static=True)
-    cell_tests: "_CellTests" = None
+    cell_tests: _CellTests = None
     children: jax.Array = None
     axes: tuple = None
     max_coarse: int = eqx.field(static=True, default=0)
     max_tests: int = eqx.field(static=True, default=0)
-    pixels: "_VoxelPixels | None" = None
+    pixels: _VoxelPixels | None = None
 
     @property
     def cells_shape(self) -> tuple[int, int, int]:
@@ -327,7 +327,7 @@ def _block_table(silhouettes):
     (both faster there than cumsum);
     float32 keeps the table exact below 2^24 pixels.
     """
-    C, H, W = silhouettes.shape
+    _C, H, W = silhouettes.shape
     B = PIXEL_BLOCK
     hb, wb = -(-H // B), -(-W // B)
     s = jnp.pad(silhouettes, ((0, 0), (0, hb * B - H), (0, wb * B - W))).astype(jnp.uint8)
@@ -518,7 +518,7 @@ def carve(p: CarvePlan, silhouettes) -> SparseHull:
     """
     C = p.rig.n_cameras
     n_cells = int(np.prod(p.cells_shape))
-    g3 = COARSE ** 3
+    COARSE ** 3
     table = _block_table(silhouettes).reshape(-1)
     counts = lambda idx: table.at[idx].get(mode="promise_in_bounds")
 
@@ -611,14 +611,27 @@ def surface(p: CarvePlan, hull: SparseHull):
     Every surface voxel of the hull lies in a listed cell (a partial cell, or a
     full cell next to a non-full one); voxels beyond the grid count as empty.
     """
-    b, S = p.block, hull.slot_cell.shape[0]
-    n_cells = hull.cell_state.size
-    slot_of_cell = jnp.full(n_cells + 1, -1, jnp.int32).at[hull.slot_cell].set(
+    return surface_of_slots(p, hull, slot_index(hull),
+                            jnp.arange(hull.slot_cell.shape[0], dtype=jnp.int32))
+
+
+def slot_index(hull: SparseHull):
+    """(n_cells + 1,) int32: the slot of every coarse cell, -1 where it has none."""
+    S, n_cells = hull.slot_cell.shape[0], hull.cell_state.size
+    return jnp.full(n_cells + 1, -1, jnp.int32).at[hull.slot_cell].set(
         jnp.arange(S, dtype=jnp.int32), mode="drop")
-    cell = jnp.stack(jnp.unravel_index(jnp.minimum(hull.slot_cell, n_cells - 1),
+
+
+def surface_of_slots(p: CarvePlan, hull: SparseHull, slot_of_cell, slots):
+    """`surface` for the slots (K,) int32 only: (K, b, b, b) bool; slot_of_cell from
+    `slot_index(hull)`."""
+    b = p.block
+    n_cells = hull.cell_state.size
+    slot_cell = hull.slot_cell[slots]
+    cell = jnp.stack(jnp.unravel_index(jnp.minimum(slot_cell, n_cells - 1),
                                        p.cells_shape), -1)
     state = jnp.pad(hull.cell_state, 1, constant_values=EMPTY)
-    occ = hull.slot_occupancy
+    occ = hull.slot_occupancy[slots]
     padded = jnp.pad(occ, ((0, 0), (1, 1), (1, 1), (1, 1)))
     for axis in range(3):
         for step in (-1, 1):
@@ -630,7 +643,7 @@ def surface(p: CarvePlan, hull: SparseHull):
             slot = slot_of_cell[flat]
             nb_state = state[tuple((nb + 1).T)]
             face = 0 if step == 1 else b - 1  # the neighbour's face that touches us
-            nb_face = jnp.take(occ[jnp.maximum(slot, 0)], face, axis=axis + 1)
+            nb_face = jnp.take(hull.slot_occupancy[jnp.maximum(slot, 0)], face, axis=axis + 1)
             nb_face = jnp.where((slot >= 0)[:, None, None], nb_face,
                                 (nb_state == FULL)[:, None, None])
             dest = [slice(None), slice(1, -1), slice(1, -1), slice(1, -1)]

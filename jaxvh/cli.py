@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 
 import typer
@@ -78,7 +76,8 @@ def train(
     gpdm_steps: int = typer.Option(200, help="optimiser budget of the GPDM fit"),
 ) -> None:
     """Learn a motion model (GPDM, RVMs, pose PCA) from a training sequence."""
-    from jaxvh import model, synth as studio
+    from jaxvh import model
+    from jaxvh import synth as studio
 
     seq = studio.load(sequence)
     m, summary = model.train(seq, model.TrainConfig(latent_dim=latent_dim,
@@ -109,7 +108,8 @@ def track(
     import jax
     import numpy as np
 
-    from jaxvh import evaluate, model, synth as studio, tracker
+    from jaxvh import evaluate, model, tracker
+    from jaxvh import synth as studio
 
     seq = studio.load(sequence)
     if cameras == 4:

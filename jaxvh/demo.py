@@ -14,12 +14,12 @@ import jax
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from jaxvh import carve, evaluate, figures, model, synth, tracker  # noqa: E402
-from jaxvh.cameras import project  # noqa: E402
-from jaxvh.synth import mocap, skeleton  # noqa: E402
+from jaxvh import carve, evaluate, figures, model, synth, tracker
+from jaxvh.cameras import project
+from jaxvh.synth import mocap, skeleton
 
 BONES = [(j.parent, i) for i, j in enumerate(skeleton.JOINTS) if j.parent >= 0]
 

@@ -84,6 +84,31 @@ def _normalise(count, radius_sum):
     return jnp.concatenate([frac, mean_r])
 
 
+def bin_sums(points, weights, axis_xy, body_height, theta=0.0, *,
+             config: DescriptorConfig = DescriptorConfig(), soft: bool = False):
+    """Per-bin sums of weights and of weight * radius / H: (M, 3), (M,) -> 2 x (n_bins,)."""
+    hc, phi, rn, inside = _polar(points, axis_xy, body_height, config)
+    w = jnp.where(inside, weights, 0).astype(hc.dtype)
+    nh, na = config.n_height, config.n_azimuth
+    ac = (phi + theta) * (na / (2 * jnp.pi))   # azimuth in bins, not yet wrapped
+    count = jnp.zeros(nh * na, hc.dtype)
+    rsum = jnp.zeros(nh * na, hc.dtype)
+    if soft:
+        hu, au = hc - 0.5, ac - 0.5
+        h0, a0 = jnp.floor(hu), jnp.floor(au)
+        fh, fa = hu - h0, au - a0
+        for hi, wh in [(h0, 1 - fh), (h0 + 1, fh)]:
+            for ai, wa in [(a0, 1 - fa), (a0 + 1, fa)]:
+                b = jnp.clip(hi, 0, nh - 1).astype(jnp.int32) * na + ai.astype(jnp.int32) % na
+                ww = w * wh * wa
+                count = count.at[b].add(ww)
+                rsum = rsum.at[b].add(ww * rn)
+        return count, rsum
+    b = (jnp.clip(jnp.floor(hc), 0, nh - 1).astype(jnp.int32) * na
+         + jnp.floor(ac).astype(jnp.int32) % na)
+    return count.at[b].add(w), rsum.at[b].add(w * rn)
+
+
 def descriptor(points, weights, axis_xy, body_height, theta=0.0, *,
                config: DescriptorConfig = DescriptorConfig(), soft: bool = False):
     """Descriptor of surface voxels: (M, 3) m, (M,) weights -> (2 * n_bins,).
@@ -91,30 +116,8 @@ def descriptor(points, weights, axis_xy, body_height, theta=0.0, *,
     weights: 1 for a surface voxel, 0 for a padding slot (any non-negative
     weight works); axis_xy: (2,) m; body_height: () m; theta: () rad.
     """
-    hc, phi, rn, inside = _polar(points, axis_xy, body_height, config)
-    w = jnp.where(inside, weights, 0).astype(hc.dtype)
-    nh, na = config.n_height, config.n_azimuth
-    ac = (phi + theta) * (na / (2 * jnp.pi))   # azimuth in bins, not yet wrapped
-    if soft:
-        hu, au = hc - 0.5, ac - 0.5
-        h0, a0 = jnp.floor(hu), jnp.floor(au)
-        fh, fa = hu - h0, au - a0
-        pairs = [(h0, 1 - fh), (h0 + 1, fh)]
-        apairs = [(a0, 1 - fa), (a0 + 1, fa)]
-        count = jnp.zeros(nh * na, hc.dtype)
-        rsum = jnp.zeros(nh * na, hc.dtype)
-        for hi, wh in pairs:
-            for ai, wa in apairs:
-                b = jnp.clip(hi, 0, nh - 1).astype(jnp.int32) * na + ai.astype(jnp.int32) % na
-                ww = w * wh * wa
-                count = count.at[b].add(ww)
-                rsum = rsum.at[b].add(ww * rn)
-        return _normalise(count, rsum)
-    b = (jnp.clip(jnp.floor(hc), 0, nh - 1).astype(jnp.int32) * na
-         + jnp.floor(ac).astype(jnp.int32) % na)
-    count = jnp.zeros(nh * na, hc.dtype).at[b].add(w)
-    rsum = jnp.zeros(nh * na, hc.dtype).at[b].add(w * rn)
-    return _normalise(count, rsum)
+    return _normalise(*bin_sums(points, weights, axis_xy, body_height, theta,
+                                config=config, soft=soft))
 
 
 def descriptors(points, weights, axis_xy, body_height, thetas, *,
@@ -162,6 +165,49 @@ def surface_points(p: carve.CarvePlan, hull: carve.SparseHull):
     return centres.reshape(-1, 3), carve.surface(p, hull).reshape(-1)
 
 
+SLOT_CHUNK = 256
+"""Cell slots visited per iteration of `surface_sums` (256 x 64 voxels)."""
+
+
+def surface_sums(p: carve.CarvePlan, hull: carve.SparseHull, sums_of, init):
+    """Accumulate `sums_of(points (M, 3) m, weights (M,))` over the hull's surface
+    voxels, `SLOT_CHUNK` cell slots at a time and over the slots in use only.
+
+    The fixed cell lists are sized for the largest hulls; a `lax.while_loop` over the
+    used chunks makes the cost follow the hull, not the lists. `init` is the zero of
+    the sums (a pytree). Not reverse-differentiable (a while loop): the soft
+    descriptor goes through `surface_points` instead.
+    """
+    C = SLOT_CHUNK
+    S = hull.slot_cell.shape[0]
+    slot_of_cell = carve.slot_index(hull)
+    n_p = jnp.minimum(hull.n_partial, p.max_partial)
+    n_b = jnp.minimum(hull.n_boundary, p.max_boundary)
+    k_p, k_b = (n_p + C - 1) // C, (n_b + C - 1) // C
+
+    def body(carry):
+        k, acc = carry
+        start = jnp.where(k < k_p, k * C, p.max_partial + (k - k_p) * C)
+        slots = start + jnp.arange(C, dtype=jnp.int32)
+        used = jnp.where(k < k_p, slots < n_p, slots < p.max_partial + n_b)
+        slots = jnp.minimum(slots, S - 1)
+        surf = carve.surface_of_slots(p, hull, slot_of_cell, slots) & used[:, None, None, None]
+        pts = carve.voxel_centres(p.grid, carve.slot_voxels(p, hull.slot_cell[slots]))
+        new = sums_of(pts.reshape(-1, 3), surf.reshape(-1))
+        return k + 1, jax.tree.map(jnp.add, acc, new)
+
+    return jax.lax.while_loop(lambda c: c[0] < k_p + k_b, body, (jnp.int32(0), init))[1]
+
+
+def hull_fine_histogram(p: carve.CarvePlan, hull: carve.SparseHull, axis_xy, body_height,
+                        subdivisions: int, *, config: DescriptorConfig = DescriptorConfig()):
+    """`fine_histogram` of the hull's surface voxels, over the used cell slots only."""
+    shape = (config.n_height, config.n_azimuth * subdivisions)
+    zero = jnp.zeros(shape, jnp.float32)
+    return surface_sums(p, hull, lambda pts, w: fine_histogram(
+        pts, w, axis_xy, body_height, subdivisions, config=config), (zero, zero))
+
+
 def hull_descriptors(p: carve.CarvePlan, silhouettes, body_height, thetas, *,
                      config: DescriptorConfig = DescriptorConfig(), soft: bool = False):
     """Silhouettes -> visual hull -> descriptors at each theta: (T,) rad -> (T, 2 n_bins).
@@ -171,8 +217,13 @@ def hull_descriptors(p: carve.CarvePlan, silhouettes, body_height, thetas, *,
     """
     hull = carve.carve(p, silhouettes)
     axis = carve.occupied_median_xy(p, hull)
-    pts, w = surface_points(p, hull)
-    return descriptors(pts, w, axis, body_height, thetas, config=config, soft=soft), hull, axis
+    if soft:   # differentiable in theta: every slot, no while loop
+        pts, w = surface_points(p, hull)
+        return descriptors(pts, w, axis, body_height, thetas, config=config, soft=True), hull, axis
+    zero = jnp.zeros((thetas.shape[0], config.n_bins), jnp.float32)
+    count, rsum = surface_sums(p, hull, lambda pts, w: jax.vmap(
+        lambda th: bin_sums(pts, w, axis, body_height, th, config=config))(thetas), (zero, zero))
+    return jax.vmap(_normalise)(count, rsum), hull, axis
 
 
 def rotate_bins(desc, k: int, config: DescriptorConfig = DescriptorConfig()):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from jaxvh.carve import Grid  # noqa: E402
+from jaxvh.carve import Grid
 
 
 def silhouettes(sil, path, title: str = "silhouettes") -> None:

@@ -21,8 +21,16 @@ import jax.scipy.linalg as jsl
 import numpy as np
 
 __all__ = [
-    "Kernel", "RBF", "Linear", "Bias", "White", "Sum",
-    "GPPosterior", "condition", "cholesky", "log_marginal_likelihood",
+    "RBF",
+    "Bias",
+    "GPPosterior",
+    "Kernel",
+    "Linear",
+    "Sum",
+    "White",
+    "cholesky",
+    "condition",
+    "log_marginal_likelihood",
 ]
 
 DEFAULT_JITTER = 1e-6

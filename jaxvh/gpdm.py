@@ -39,8 +39,19 @@ from tqdm.auto import tqdm
 from jaxvh import gp, pca
 
 __all__ = [
-    "GPDMData", "GPDMParams", "GPDM", "FitInfo", "GPDMFitError",
-    "prepare", "init_params", "objective", "fit", "posterior", "mu_V", "sigma2_V", "mu_X",
+    "GPDM",
+    "FitInfo",
+    "GPDMData",
+    "GPDMFitError",
+    "GPDMParams",
+    "fit",
+    "init_params",
+    "mu_V",
+    "mu_X",
+    "objective",
+    "posterior",
+    "prepare",
+    "sigma2_V",
 ]
 
 W_PRIOR_SCALE = 1e3  # kappa of the broad half-normal prior on W (Wang et al.)

@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 import jaxvh
 from jaxvh import carve, descriptor, gpdm, pca, rvm
 from jaxvh.descriptor import DescriptorConfig
+from jaxvh.fileformat import check_header
 
 FORMAT = "jaxvh-model"
 VERSION = 1
@@ -262,15 +263,11 @@ def load(path) -> Model:
         header = json.loads(arrays.pop("header").tobytes().decode())
     except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
         raise ValueError(f"{path} is not a jaxvh model file (no header)") from None
-    if header.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a jaxvh model file (format {header.get('format')!r})")
-    if header.get("version", 0) > VERSION:
-        raise ValueError(f"{path} has model format version {header['version']}, newer than "
-                         f"this jaxvh ({jaxvh.__version__}) reads ({VERSION}); upgrade jaxvh")
+    check_header(header, path, FORMAT, VERSION, "model")
     try:
         model = _decode(header["tree"], arrays)
     except (KeyError, AttributeError, TypeError, ImportError, ValueError) as err:
         raise ValueError(f"{path} is a corrupt or incompatible jaxvh model file: {err}") from None
     if not isinstance(model, Model):
-        raise ValueError(f"{path} does not hold a jaxvh Model")
+        raise ValueError(f"{path} does not hold a jaxvh Model")  # noqa: TRY004 (a bad file)
     return model

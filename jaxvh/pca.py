@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["PCA", "fit", "transform", "inverse"]
+__all__ = ["PCA", "fit", "inverse", "transform"]
 
 
 class PCA(NamedTuple):

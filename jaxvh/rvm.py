@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-__all__ = ["RVM", "FitInfo", "fit", "predict", "design_matrix"]
+__all__ = ["RVM", "FitInfo", "design_matrix", "fit", "predict"]
 
 
 class RVM(eqx.Module):

@@ -173,9 +173,8 @@ def _observe(tracker: Tracker, silhouettes):
     cfg = tracker.model.config.descriptor
     hull = carve.carve(p, silhouettes)
     axis = carve.occupied_median_xy(p, hull)
-    pts, w = descriptor.surface_points(p, hull)
-    count, rsum = descriptor.fine_histogram(pts, w, axis, tracker.body_height,
-                                            tracker.subdivisions, config=cfg)
+    count, rsum = descriptor.hull_fine_histogram(p, hull, axis, tracker.body_height,
+                                                 tracker.subdivisions, config=cfg)
     steps = jnp.arange(tracker.n_candidates)
     V = descriptor.shifted_descriptors(count, rsum, steps, config=cfg)
     return V, jnp.sum(count) >= tracker.min_surface, hull.overflow

@@ -1,3 +1,4 @@
+import jax
 import numpy as np
 import pytest
 
@@ -27,3 +28,10 @@ def trained():
     seq = synth.generate("walk", "loose", 8, 60, subject=0, seed=0, progress=False)
     m, summary = model.train(seq, model.TrainConfig(gpdm_steps=60), progress=False)
     return seq, m, summary
+
+
+@pytest.fixture
+def x64():
+    """Float64 for the tests that check training numerics."""
+    with jax.enable_x64(True):
+        yield

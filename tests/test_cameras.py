@@ -1,5 +1,4 @@
 import cv2
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -52,7 +51,7 @@ def test_projection_matches_kornia_pinhole(rng):
 
 def test_studio_rig_looks_at_target_and_sees_default_grid():
     rig = cameras.studio_rig(8)
-    uv, depth = cameras.project(rig, np.array([[0.0, 0.0, 0.9]]))
+    uv, _depth = cameras.project(rig, np.array([[0.0, 0.0, 0.9]]))
     np.testing.assert_allclose(np.asarray(uv[:, 0]), [[511.5, 383.5]] * 8, atol=1e-3)
     corners_uv, corners_z = cameras.project(rig, carve.studio_grid().corners())
     corners_uv = np.asarray(corners_uv)

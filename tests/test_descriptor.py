@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxvh import analytic, carve, descriptor as D
+from jaxvh import analytic, carve
+from jaxvh import descriptor as D
 
 CFG = D.DescriptorConfig()
 H = 1.7
@@ -92,7 +93,7 @@ def test_hull_descriptor_of_cylinder_recovers_its_radius(rig, grid):
     hit = (disc >= 0) & (hi > 0.4) & (lo < 1.2)
     sil = hit.reshape(rig.n_cameras, rig.height, rig.width)
     p = carve.plan(rig, grid)
-    desc, hull, axis = jax.jit(D.hull_descriptors, static_argnums=())(
+    desc, _hull, axis = jax.jit(D.hull_descriptors, static_argnums=())(
         p, jnp.asarray(sil), jnp.float32(H), jnp.zeros(1))
     np.testing.assert_allclose(np.asarray(axis), [cx, cy], atol=grid.voxel_size)
     counts, radii = np.asarray(desc[0, :80]).reshape(5, 16), np.asarray(desc[0, 80:]).reshape(5, 16)
@@ -100,3 +101,29 @@ def test_hull_descriptor_of_cylinder_recovers_its_radius(rig, grid):
     mid = radii[1]
     assert np.all(counts[1] > 0)
     np.testing.assert_allclose(mid * H, r0, atol=1.5 * grid.voxel_size)
+
+
+def test_hull_descriptors_equal_descriptor_of_dense_hull_surface(rig, grid):
+    """Oracle: dense carving of every voxel, its numpy 6-neighbour surface, the median axis."""
+    shape = analytic.body_scene(skirt=True, height=1.2)
+    sil = analytic.silhouettes(rig, shape)
+    dense = carve.dense_visual_hull(rig, grid, sil)
+    centres = grid.centres()
+    pts = centres[carve.dense_surface(dense)]
+    occ = centres[dense]
+    axis = np.array([np.sort(occ[:, k])[(len(occ) - 1) // 2] for k in range(2)])
+    thetas = jnp.asarray([0.013, 0.7, -2.0])   # not on a bin edge: voxels lie on 0, 45, 90 deg
+    expected = D.descriptors(jnp.asarray(pts), jnp.ones(len(pts)), jnp.asarray(axis), H, thetas)
+    p = carve.plan(rig, grid)
+    got, _, got_axis = jax.jit(D.hull_descriptors)(p, jnp.asarray(sil), jnp.float32(H), thetas)
+    np.testing.assert_allclose(np.asarray(got_axis), axis, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-5)
+    # The tracker's path, one fine histogram (its bin edges pass through the voxel
+    # centres on the axis lines, which may fall on either side: totals exact, bins close).
+    hull = carve.carve(p, jnp.asarray(sil))
+    count, rsum = D.hull_fine_histogram(p, hull, jnp.asarray(axis, jnp.float32), H, 4)
+    ref_count, ref_rsum = D.fine_histogram(jnp.asarray(pts, jnp.float32), jnp.ones(len(pts)),
+                                           jnp.asarray(axis, jnp.float32), H, 4)
+    assert float(count.sum()) == float(ref_count.sum()) > 100
+    np.testing.assert_allclose(float(rsum.sum()), float(ref_rsum.sum()), rtol=1e-5)
+    assert np.abs(np.asarray(count) - np.asarray(ref_count)).sum() <= 0.02 * float(count.sum())

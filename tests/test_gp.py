@@ -7,12 +7,6 @@ from jax.test_util import check_grads
 from jaxvh import gp
 
 
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 def _data(n=7, d=2, D=3, seed=0):
     rng = np.random.default_rng(seed)
     X = rng.normal(size=(n, d))

@@ -1,3 +1,5 @@
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -5,12 +7,6 @@ import pytest
 from jax.test_util import check_grads
 
 from jaxvh import gpdm
-
-
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
 
 
 def noisy_circle(N=100, D=30, seed=0):
@@ -41,7 +37,7 @@ def _np_objective(p, V_seqs, balanced):
             + 0.5 * np.trace(np.linalg.solve(Kv, (V * w) @ (V * w).T)) - N * np.log(w).sum()
             + 0.5 * N * D * np.log(2 * np.pi))
     starts = np.cumsum([0] + [len(s) for s in V_seqs])
-    prev = np.concatenate([np.arange(a, b - 1) for a, b in zip(starts[:-1], starts[1:])])
+    prev = np.concatenate([np.arange(a, b - 1) for a, b in itertools.pairwise(starts)])
     Xi, Xo = X[prev], X[prev + 1]
     lin, rx, wx = kx.k1.k1, kx.k1.k2, kx.k2
     Kx = (np.exp(lin.log_variance) * Xi @ Xi.T

@@ -1,8 +1,6 @@
 import json
-import zipfile
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

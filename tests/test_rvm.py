@@ -8,12 +8,6 @@ import pytest
 from jaxvh import rvm
 
 
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 def sinc_data(n=200, noise=0.1, seed=0):
     rng = np.random.default_rng(seed)
     X = rng.uniform(-10, 10, size=(n, 1))
@@ -72,7 +66,7 @@ def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64
 
 def test_rvm_fit_matches_closed_form_on_its_relevance_vectors(x64):
     X, y, _, _ = sinc_data()
-    model, info = rvm.fit(X, y, lengthscale=2.0)
+    model, _info = rvm.fit(X, y, lengthscale=2.0)
     keep = np.isfinite(np.asarray(model.alpha))
     Phi = np.asarray(rvm.design_matrix(jnp.asarray(X), model.centres, model.lengthscale))[:, keep]
     t = (y - model.y_mean[0]) / model.y_scale[0]

@@ -25,6 +25,7 @@ from tqdm.auto import tqdm
 import jaxvh
 from jaxvh.cameras import FOUR_OF_EIGHT, Rig, make_rig, studio_rig
 from jaxvh.carve import Grid, studio_grid
+from jaxvh.fileformat import check_header
 from jaxvh.synth import body, mocap, render, skeleton
 
 FORMAT = "jaxvh-sequence"
@@ -225,11 +226,7 @@ def load(path) -> Sequence:
         meta = json.loads(data["meta"].tobytes().decode())
     except (ValueError, KeyError, OSError) as err:
         raise ValueError(f"{path} is not a jaxvh sequence file: {err}") from None
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a jaxvh sequence file (format {meta.get('format')!r})")
-    if meta.get("version", 0) > VERSION:
-        raise ValueError(f"{path} has sequence format version {meta['version']}; this "
-                         f"jaxvh reads version {VERSION}")
+    check_header(meta, path, FORMAT, VERSION, "sequence")
     rig = make_rig(data["rig_K"], data["rig_R"], data["rig_t"], data["rig_dist"],
                    width=meta["width"], height=meta["height"])
     g = meta["grid"]
