@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from jaxvh import gpdm, model, synth  # noqa: E402
+from jaxvh import gpdm, model, synth
 
 
 def main(argv=None):
