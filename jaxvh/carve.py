@@ -698,18 +698,24 @@ def occupied_median_xy(p: CarvePlan, hull: SparseHull):
     return jnp.stack(medians)
 
 
-def check_silhouettes(rig: Rig, silhouettes) -> np.ndarray:
-    """Validate (C, H, W) boolean silhouettes for `rig`; returns them as a numpy array."""
-    sil = np.asarray(silhouettes)
+def check_silhouettes(rig: Rig, silhouettes):
+    """Validate (C, H, W) boolean silhouettes for `rig` and return them as an array.
+
+    NumPy arrays and JAX arrays pass through; other arrays that speak DLPack (a torch
+    tensor, on the CPU or a GPU) become JAX arrays without a copy.
+    """
+    sil = silhouettes
+    if not isinstance(sil, (np.ndarray, jax.Array)):
+        sil = jnp.from_dlpack(sil) if hasattr(sil, "__dlpack__") else np.asarray(sil)
     if sil.dtype != np.bool_:
         raise TypeError(f"silhouettes must be a bool array, got dtype {sil.dtype} "
                         "(threshold masks first, e.g. `mask > 0`)")
     expected = (rig.n_cameras, rig.height, rig.width)
     if sil.ndim != 3 or sil.shape[0] != rig.n_cameras:
-        raise ValueError(f"silhouettes have shape {sil.shape}; this rig has "
+        raise ValueError(f"silhouettes have shape {tuple(sil.shape)}; this rig has "
                          f"{rig.n_cameras} cameras and needs {expected}")
     if sil.shape != expected:
-        raise ValueError(f"silhouettes have shape {sil.shape}; this rig's images are "
+        raise ValueError(f"silhouettes have shape {tuple(sil.shape)}; this rig's images are "
                          f"{rig.width}x{rig.height}, so it needs {expected}")
     return sil
 

@@ -316,7 +316,14 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     return new_state, Estimate(angles, latent, theta, valid, ess, overflow)
 
 
-step_jit = eqx.filter_jit(step)
+_step_compiled = eqx.filter_jit(step)
+
+
+def step_jit(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouettes):
+    """`step` compiled once per configuration, after checking the silhouettes' shape and
+    dtype against the tracker's rig (a clear error instead of a tracing failure)."""
+    sil = carve.check_silhouettes(tracker.plan.rig, silhouettes)
+    return _step_compiled(tracker, params, state, jnp.asarray(sil))
 
 
 def unpack_silhouettes(packed, width: int):
@@ -335,4 +342,16 @@ def track(tracker: Tracker, params: TrackerParams, state: TrackerState, packed_s
     return jax.lax.scan(body, state, packed_silhouettes)
 
 
-track_jit = eqx.filter_jit(track)
+_track_compiled = eqx.filter_jit(track)
+
+
+def track_jit(tracker: Tracker, params: TrackerParams, state: TrackerState, packed_silhouettes):
+    """`track` compiled once per configuration, after checking the packed silhouettes."""
+    rig = tracker.plan.rig
+    packed = packed_silhouettes
+    expected = (rig.n_cameras, rig.height, -(-rig.width // 8))
+    if packed.ndim != 4 or tuple(packed.shape[1:]) != expected or packed.dtype != np.uint8:
+        raise ValueError(f"packed silhouettes must be uint8 of shape (T, {expected[0]}, "
+                         f"{expected[1]}, {expected[2]}) (np.packbits along the rows), got "
+                         f"{packed.dtype} {tuple(packed.shape)}")
+    return _track_compiled(tracker, params, state, jnp.asarray(packed))

@@ -100,3 +100,12 @@ def test_bad_grid_is_rejected():
         carve.Grid((0, 0, 0), -1.0, (4, 4, 4))
     with pytest.raises(ValueError, match="block 4 must divide"):
         carve.plan(cameras.studio_rig(2), carve.Grid((-0.5, -0.5, 0), 0.02, (50, 50, 50)))
+
+
+def test_torch_silhouettes_arrive_through_dlpack(rig, grid):
+    torch = pytest.importorskip("torch")
+    sil = analytic.silhouettes(rig, analytic.SPHERE)
+    from_torch = carve.visual_hull(rig, grid, torch.from_numpy(sil))
+    np.testing.assert_array_equal(from_torch, carve.visual_hull(rig, grid, sil))
+    with pytest.raises(TypeError, match="bool"):
+        carve.visual_hull(rig, grid, torch.from_numpy(sil.astype(np.uint8)))

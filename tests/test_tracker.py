@@ -94,6 +94,13 @@ def test_bad_tracker_settings_are_rejected(trained, test_seq):
     with pytest.raises(ValueError, match="body_height"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=17.0)
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, n_particles=8)
+    params = tracker.default_params()
     with pytest.raises(ValueError, match="shape"):
-        tracker.init(tr, tracker.default_params(), jax.random.key(0),
-                     np.zeros((4, 768, 1024), bool))
+        tracker.init(tr, params, jax.random.key(0), np.zeros((4, 768, 1024), bool))
+    state = tracker.init(tr, params, jax.random.key(0))
+    with pytest.raises(ValueError, match="8 cameras"):
+        tracker.step_jit(tr, params, state, np.zeros((4, 768, 1024), bool))
+    with pytest.raises(TypeError, match="bool"):
+        tracker.step_jit(tr, params, state, np.zeros((8, 768, 1024), np.uint8))
+    with pytest.raises(ValueError, match="packed silhouettes"):
+        tracker.track_jit(tr, params, state, np.zeros((3, 8, 768, 1024), np.uint8))
