@@ -239,6 +239,30 @@ def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 6144,
                      fine, ch, axes, max_coarse, max_tests, pixels)
 
 
+LIST_FIELDS = ("max_partial", "max_boundary", "max_coarse", "max_tests")
+_NEEDS = ("n_partial", "n_boundary", "n_coarse", "n_tests")
+
+
+def sized_for(p: CarvePlan, frames, headroom: float = 1.5, granule: int = 256) -> CarvePlan:
+    """The plan with its fixed lists sized for sample frames (an iterable of (C, H, W)
+    bool silhouettes): `headroom` x the most any frame needs, rounded up to a multiple
+    of `granule`, and never smaller than the plan's own sizes. The arrays are shared."""
+    n_cells = int(np.prod(p.cells_shape))
+    caps = (n_cells, n_cells, max(1, n_cells // COARSE ** 3 + 1), n_cells * p.rig.n_cameras)
+    defaults = (6144, 2048, 2048, 16384)      # plan()'s, the probe starts above them
+    probe = dataclasses.replace(p, **{k: min(cap, max(4 * getattr(p, k), 2 * d))
+                                      for k, cap, d in zip(LIST_FIELDS, caps, defaults)})
+    carve_jit = eqx.filter_jit(carve)
+    need = np.zeros(len(_NEEDS), int)
+    for sil in frames:
+        hull = carve_jit(probe, jnp.asarray(check_silhouettes(p.rig, sil)))
+        check_overflow(probe, hull)
+        need = np.maximum(need, [int(getattr(hull, k)) for k in _NEEDS])
+    sizes = {k: max(getattr(p, k), int(np.ceil(headroom * n / granule)) * granule)
+             for k, n in zip(LIST_FIELDS, need)}
+    return dataclasses.replace(p, **sizes)
+
+
 class _VoxelPixels(NamedTuple):
     """Per (cell, camera): base, the flat pixel index (camera offset included) of
     the top-left corner of the pixels its voxel centres fall on; per voxel: code,

@@ -118,16 +118,14 @@ def track(
         raise typer.BadParameter(f"--cameras must be 0 or 4 for this {seq.rig.n_cameras}-camera "
                                  "sequence")
     m = model.load(model_file)
-    tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles)
-    if body_height > 0:
-        tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method,
-                                  n_particles=particles, body_height=body_height)
-    else:
-        first = [seq.frame_silhouettes(t) for t in range(min(10, seq.n_frames))]
-        height = tracker.estimate_body_height(tr, first)
-        typer.echo(f"estimated body height {height:.3f} m from the visual hull")
-        tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method,
-                                  n_particles=particles, body_height=height)
+    # The first frames size the carving lists and, when not given, the body height.
+    first = [seq.frame_silhouettes(t) for t in range(min(10, seq.n_frames))]
+    tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
+                              sample_silhouettes=first)
+    if body_height <= 0:
+        body_height = tracker.estimate_body_height(tr, first)
+        typer.echo(f"estimated body height {body_height:.3f} m from the visual hull")
+    tr = tracker.with_body_height(tr, body_height)
     r = evaluate.run_sequence(tr, tracker.default_params(), jax.random.key(seed), seq)
     np.savez_compressed(out, joint_names=np.array(m.joint_names),
                         **{k: np.asarray(v) for k, v in r.items()})

@@ -126,19 +126,29 @@ class Estimate(NamedTuple):
 def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5",
                  body_height: float | None = None, n_particles: int = 256,
                  subdivisions: int = 4, window: int = 8, min_surface: int = 50,
-                 **plan_options) -> Tracker:
+                 sample_silhouettes=None, **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
-    the training subject's; `estimate_body_height` gives one from silhouettes)."""
+    the training subject's; `estimate_body_height` gives one from silhouettes);
+    sample_silhouettes: frames (each (C, H, W) bool) to size the carving's fixed cell
+    lists from (`carve.sized_for`), for hulls larger than the defaults expect."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if n_particles < 1 or subdivisions < 1 or window < 0:
         raise ValueError("n_particles and subdivisions must be >= 1 and window >= 0")
-    height = model.body_height if body_height is None else float(body_height)
+    p = carve.plan(rig, grid, **plan_options)
+    if sample_silhouettes is not None:
+        p = carve.sized_for(p, sample_silhouettes)
+    tracker = Tracker(model, p, jnp.float32(model.body_height), method, n_particles,
+                      subdivisions, window, min_surface)
+    return tracker if body_height is None else with_body_height(tracker, body_height)
+
+
+def with_body_height(tracker: Tracker, body_height: float) -> Tracker:
+    """The same tracker for a subject of `body_height` m (no recompilation)."""
+    height = float(body_height)
     if not (np.isfinite(height) and 0.5 < height < 3.0):
         raise ValueError(f"body_height must be a person's height in metres, got {height}")
-    p = carve.plan(rig, grid, **plan_options)
-    return Tracker(model, p, jnp.float32(height), method, n_particles, subdivisions,
-                   window, min_surface)
+    return eqx.tree_at(lambda t: t.body_height, tracker, jnp.float32(height))
 
 
 def estimate_body_height(tracker: Tracker, silhouettes_frames) -> float:

@@ -109,3 +109,18 @@ def test_torch_silhouettes_arrive_through_dlpack(rig, grid):
     np.testing.assert_array_equal(from_torch, carve.visual_hull(rig, grid, sil))
     with pytest.raises(TypeError, match="bool"):
         carve.visual_hull(rig, grid, torch.from_numpy(sil.astype(np.uint8)))
+
+
+def test_lists_sized_from_sample_frames_hold_a_large_hull(rig, grid):
+    """A hull that overflows small lists fits once the plan is sized from it; the result
+    then equals dense carving (the oracle)."""
+    sil = analytic.silhouettes(rig, analytic.TWO_SPHERES + analytic.BOX)
+    small = carve.plan(rig, grid, max_partial=64, max_boundary=64, max_coarse=64, max_tests=64)
+    with pytest.raises(RuntimeError, match="max_partial"):
+        carve.check_overflow(small, carve.carve(small, jnp.asarray(sil)))
+    sized = carve.sized_for(small, [sil])
+    assert sized.max_partial > 64 and sized.max_partial % 256 == 0
+    hull = carve.carve(sized, jnp.asarray(sil))
+    carve.check_overflow(sized, hull)
+    np.testing.assert_array_equal(np.asarray(carve.to_dense(sized, hull)),
+                                  carve.dense_visual_hull(rig, grid, sil))
