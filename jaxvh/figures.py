@@ -54,19 +54,3 @@ def hull_vs_refined(grid: Grid, refined, hull, path, axis_xy=None) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-def descriptor_bars(desc, path, n_height: int = 5, n_azimuth: int = 16) -> None:
-    """Save the two halves of a descriptor as (height x azimuth) images."""
-    half = n_height * n_azimuth
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3))
-    for ax, data, name in ((axes[0], desc[:half], "surface voxel fraction"),
-                           (axes[1], desc[half:], "mean radius / H")):
-        im = ax.imshow(data.reshape(n_height, n_azimuth), origin="lower", aspect="auto")
-        ax.set_xlabel("azimuth bin")
-        ax.set_ylabel("height bin")
-        ax.set_title(name)
-        fig.colorbar(im, ax=ax)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
