@@ -87,13 +87,12 @@ def run(out: Path, *, motion: str = "dance_a", cameras: int = 8, train_frames: i
         test = evaluate.camera_subset(test)
     params = tracker.default_params()
     first = [test.frame_silhouettes(t) for t in range(min(10, test_frames))]
+    base = tracker.make_tracker(trained, test.rig, test.grid, body_height=test.subject.height,
+                                n_particles=particles, sample_silhouettes=first)
     results = {}
     for method in tracker.METHODS:
-        tr = tracker.make_tracker(trained, test.rig, test.grid, method=method,
-                                  body_height=test.subject.height, n_particles=particles,
-                                  sample_silhouettes=first)
-        results[method] = evaluate.run_sequence(tr, params, jax.random.key(seed), test,
-                                                progress=progress)
+        results[method] = evaluate.run_sequence(tracker.with_method(base, method), params,
+                                                jax.random.key(seed), test, progress=progress)
     table = {m: {"rms_deg": evaluate.rms_deg(r["joint_angles"], test.joint_angles),
                  "geodesic_deg": float(np.mean(r["geodesic_deg"])),
                  "heading_error_deg": float(np.median(r["heading_error_deg"])),

@@ -41,6 +41,7 @@ find the orientation against the training descriptors.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import equinox as eqx
@@ -141,6 +142,13 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
     tracker = Tracker(model, p, jnp.float32(model.body_height), method, n_particles,
                       subdivisions, window, min_surface)
     return tracker if body_height is None else with_body_height(tracker, body_height)
+
+
+def with_method(tracker: Tracker, method: str) -> Tracker:
+    """The same tracker (carving plan shared, not rebuilt) running another method."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    return dataclasses.replace(tracker, method=method)
 
 
 def with_body_height(tracker: Tracker, body_height: float) -> Tracker:

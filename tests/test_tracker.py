@@ -91,6 +91,8 @@ def test_bad_tracker_settings_are_rejected(trained, test_seq):
     _, m, _ = trained
     with pytest.raises(ValueError, match="method"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M9")
+    with pytest.raises(ValueError, match="method"):
+        tracker.with_method(tracker.make_tracker(m, test_seq.rig, test_seq.grid), "M0")
     with pytest.raises(ValueError, match="body_height"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=17.0)
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, n_particles=8)
