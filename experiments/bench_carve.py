@@ -45,14 +45,15 @@ def bench_rig(rig, grid, sil, body_height, repeats):
     _desc, hull, _ = jax.block_until_ready(step(p, sil_j))
     compile_s = time.perf_counter() - t0
     carve.check_overflow(p, hull)
-    # Stages timed one by one on the previous stage's output.
+    # Stages timed one by one on the previous stage's output (surface_descriptor
+    # includes the surface pass, as in the per-frame step).
     axis = carve.occupied_median_xy(p, hull)
-    pts, w = descriptor.surface_points(p, hull)
     stages = {
         "carve": (jax.jit(carve.carve), (p, sil_j)),
-        "surface": (jax.jit(descriptor.surface_points), (p, hull)),
         "median": (jax.jit(carve.occupied_median_xy), (p, hull)),
-        "descriptor": (jax.jit(descriptor.descriptor), (pts, w, axis, body_height)),
+        "surface": (jax.jit(carve.packed_surface), (p, hull)),
+        "surface_descriptor": (jax.jit(descriptor.surface_descriptors),
+                               (p, hull, axis, body_height, jnp.zeros(1))),
     }
     stage_ms = {}
     for name, (fn, args) in stages.items():

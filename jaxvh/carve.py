@@ -195,7 +195,7 @@ def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 6144,
          max_tests: int | None = None, pixel_table: bool | None = None) -> CarvePlan:
     """Precompute the cells' image rectangles for a static rig and grid.
 
-    block: cell edge in voxels (must divide every grid dimension);
+    block: cell edge in voxels (must divide every grid dimension, at most 5);
     max_partial / max_boundary: fixed list sizes for partial cells and for full
     cells on the hull's boundary; max_coarse: list size for coarse cells
     (COARSE^3 cells) that are partial or touch a non-full one (default
@@ -209,6 +209,9 @@ def plan(rig: Rig, grid: Grid, *, block: int = 4, max_partial: int = 6144,
         raise ValueError(f"outside must be 'carve' or 'keep', got {outside!r}")
     if block < 1 or any(s % block for s in grid.shape):
         raise ValueError(f"block {block} must divide the grid shape {grid.shape}")
+    if block > 5:
+        raise ValueError(f"block {block} is too large: a cell's y-z slab of block^2 "
+                         "voxels must fit in 32 bits (`packed_surface`)")
     check_grid_seen(rig, grid)
     max_coarse = max(1, max_partial // 3) if max_coarse is None else max_coarse
     max_tests = max(rig.n_cameras, 8 * max_partial // 3) if max_tests is None else max_tests
@@ -354,9 +357,11 @@ def _block_table(silhouettes):
     _C, H, W = silhouettes.shape
     B = PIXEL_BLOCK
     hb, wb = -(-H // B), -(-W // B)
-    s = jnp.pad(silhouettes, ((0, 0), (0, hb * B - H), (0, wb * B - W))).astype(jnp.uint8)
-    counts = sum(s[:, i::B, j::B] for i in range(B) for j in range(B))
-    table = _prefix_sum_mm(_prefix_sum(counts.astype(jnp.float32), 1), 2)
+    s = silhouettes
+    if (hb * B, wb * B) != (H, W):
+        s = jnp.pad(s, ((0, 0), (0, hb * B - H), (0, wb * B - W)))
+    counts = sum(s[:, i::B, j::B].astype(jnp.float32) for i in range(B) for j in range(B))
+    table = _prefix_sum_mm(_prefix_sum(counts, 1), 2)
     return jnp.pad(table, ((0, 0), (1, 0), (1, 0)))
 
 
@@ -457,9 +462,13 @@ def slot_voxels(p: CarvePlan, slot_cell):
     return cell[:, None, :] * p.block + _local_offsets(p.block)[None]
 
 
-def voxel_centres(grid: Grid, voxel_index):
-    """(..., 3) integer voxel indices -> (..., 3) centres in metres."""
-    return jnp.asarray(grid.origin) + (voxel_index + 0.5) * grid.voxel_size
+def slot_columns(p: CarvePlan, slot_cell):
+    """(S,) flat cell indices -> the voxel centres of each cell as columns, metres:
+    x (S, b, 1), y (S, 1, b), z (S, 1, 1, b) (broadcasting to (S, b, b, b))."""
+    cell = jnp.unravel_index(jnp.minimum(slot_cell, int(np.prod(p.cells_shape)) - 1),
+                             p.cells_shape)
+    x, y, z = (ax[(c * p.block)[:, None] + jnp.arange(p.block)] for ax, c in zip(p.axes, cell))
+    return x[:, :, None], y[:, None, :], z[:, None, None, :]
 
 
 def _carve_points(p: CarvePlan, silhouettes, points):
@@ -542,7 +551,6 @@ def carve(p: CarvePlan, silhouettes) -> SparseHull:
     """
     C = p.rig.n_cameras
     n_cells = int(np.prod(p.cells_shape))
-    COARSE ** 3
     table = _block_table(silhouettes).reshape(-1)
     counts = lambda idx: table.at[idx].get(mode="promise_in_bounds")
 
@@ -629,57 +637,64 @@ def to_dense(p: CarvePlan, hull: SparseHull):
     return cells.reshape(p.grid.shape)
 
 
+def _pack(occ):
+    """(S, b, b, b) bool -> (S, b) uint32: per x-slab i, bit j * b + k set iff voxel
+    (i, j, k) is. A sum of selects: XLA's CPU reduces small axes slowly."""
+    b = occ.shape[-1]
+    bits = occ.reshape(occ.shape[:2] + (b * b,))
+    return sum(jnp.where(bits[..., n], jnp.uint32(1 << n), jnp.uint32(0)) for n in range(b * b))
+
+
+def unpack(words, block: int):
+    """(S, b) uint32 from `_pack` -> (S, b, b, b) bool."""
+    bits = (words[..., None] >> jnp.arange(block * block, dtype=jnp.uint32)) & 1
+    return bits.astype(bool).reshape(words.shape + (block, block))
+
+
+def packed_surface(p: CarvePlan, hull: SparseHull):
+    """(S, b) uint32: `surface` bit-packed as `_pack` does, for every slot at once.
+
+    Per slot and direction, the 6-neighbour in that direction is a shift of the
+    slot's own words, and across the cell's face the neighbour cell's words (its
+    slot's, all ones if it is FULL without one, zero if EMPTY or beyond the grid).
+    """
+    b = p.block
+    n_cells = hull.cell_state.size
+    ones = jnp.uint32((1 << b * b) - 1)
+    row0 = jnp.uint32((1 << b) - 1)                           # bits of j = 0
+    col0 = jnp.uint32(sum(1 << (j * b) for j in range(b)))    # bits of k = 0
+    # The words of every cell, and zero for index n_cells (beyond the grid); a
+    # scatter, so that XLA does not fuse the packing into each use below.
+    full = jnp.append(hull.cell_state.reshape(-1), EMPTY) == FULL
+    words = jnp.broadcast_to(jnp.where(full, ones, jnp.uint32(0))[:, None], (n_cells + 1, b))
+    words = words.at[hull.slot_cell].set(_pack(hull.slot_occupancy))
+    flat = jnp.minimum(hull.slot_cell, n_cells)
+    cell = jnp.unravel_index(jnp.minimum(flat, n_cells - 1), p.cells_shape)
+    strides = (p.cells_shape[1] * p.cells_shape[2], p.cells_shape[2], 1)
+
+    def neighbour(axis, step):
+        inside = (cell[axis] + step >= 0) & (cell[axis] + step < p.cells_shape[axis])
+        return words[jnp.where(inside & (flat < n_cells), flat + step * strides[axis], n_cells)]
+
+    occ = words[flat]
+    (xm, xp), (ym, yp), (zm, zp) = ((neighbour(a, -1), neighbour(a, 1)) for a in range(3))
+    interior = (occ
+                & jnp.concatenate([xm[:, -1:], occ[:, :-1]], 1)
+                & jnp.concatenate([occ[:, 1:], xp[:, :1]], 1)
+                & (((occ << b) & ones) | (ym >> (b * (b - 1))))
+                & ((occ >> b) | ((yp & row0) << (b * (b - 1))))
+                & (((occ << 1) & ~col0 & ones) | ((zm >> (b - 1)) & col0))
+                & (((occ >> 1) & ~(col0 << (b - 1))) | ((zp & col0) << (b - 1))))
+    return occ & ~interior
+
+
 def surface(p: CarvePlan, hull: SparseHull):
     """(S, b, b, b) bool: occupied voxels of the listed cells with an empty 6-neighbour.
 
     Every surface voxel of the hull lies in a listed cell (a partial cell, or a
     full cell next to a non-full one); voxels beyond the grid count as empty.
     """
-    return surface_of_slots(p, hull, slot_index(hull),
-                            jnp.arange(hull.slot_cell.shape[0], dtype=jnp.int32))
-
-
-def slot_index(hull: SparseHull):
-    """(n_cells + 1,) int32: the slot of every coarse cell, -1 where it has none."""
-    S, n_cells = hull.slot_cell.shape[0], hull.cell_state.size
-    return jnp.full(n_cells + 1, -1, jnp.int32).at[hull.slot_cell].set(
-        jnp.arange(S, dtype=jnp.int32), mode="drop")
-
-
-def surface_of_slots(p: CarvePlan, hull: SparseHull, slot_of_cell, slots):
-    """`surface` for the slots (K,) int32 only: (K, b, b, b) bool; slot_of_cell from
-    `slot_index(hull)`."""
-    b = p.block
-    n_cells = hull.cell_state.size
-    slot_cell = hull.slot_cell[slots]
-    cell = jnp.stack(jnp.unravel_index(jnp.minimum(slot_cell, n_cells - 1),
-                                       p.cells_shape), -1)
-    state = jnp.pad(hull.cell_state, 1, constant_values=EMPTY)
-    occ = hull.slot_occupancy[slots]
-    padded = jnp.pad(occ, ((0, 0), (1, 1), (1, 1), (1, 1)))
-    for axis in range(3):
-        for step in (-1, 1):
-            nb = cell.at[:, axis].add(step)
-            inside = jnp.all((nb >= 0) & (nb < jnp.asarray(p.cells_shape)), axis=1)
-            flat = jnp.where(inside, jnp.ravel_multi_index(
-                tuple(jnp.clip(nb, 0, jnp.asarray(p.cells_shape) - 1).T),
-                p.cells_shape, mode="clip"), n_cells)
-            slot = slot_of_cell[flat]
-            nb_state = state[tuple((nb + 1).T)]
-            face = 0 if step == 1 else b - 1  # the neighbour's face that touches us
-            nb_face = jnp.take(hull.slot_occupancy[jnp.maximum(slot, 0)], face, axis=axis + 1)
-            nb_face = jnp.where((slot >= 0)[:, None, None], nb_face,
-                                (nb_state == FULL)[:, None, None])
-            dest = [slice(None), slice(1, -1), slice(1, -1), slice(1, -1)]
-            dest[axis + 1] = 0 if step == -1 else b + 1
-            padded = padded.at[tuple(dest)].set(nb_face)
-    interior = jnp.ones_like(occ)
-    for axis in range(3):
-        for shift in (0, 2):
-            sl = [slice(None), slice(1, -1), slice(1, -1), slice(1, -1)]
-            sl[axis + 1] = slice(shift, shift + b)
-            interior = interior & padded[tuple(sl)]
-    return occ & ~interior
+    return unpack(packed_surface(p, hull), p.block)
 
 
 def dense_surface(occ):

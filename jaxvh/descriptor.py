@@ -66,14 +66,22 @@ def fast_atan2(y, x):
     return jnp.where(y < 0, -r, r)
 
 
-def _polar(points, axis_xy, body_height, config: DescriptorConfig):
-    """(M, 3) m -> height coordinate in bins, azimuth (rad), radius / H, inside mask."""
-    dx, dy = points[:, 0] - axis_xy[0], points[:, 1] - axis_xy[1]
+def _columns(points):
+    """(M, 3) m -> points as columns of one (`_polar`): x (M,), y (M,), z (M, 1)."""
+    return points[:, 0], points[:, 1], points[:, 2:]
+
+
+def _polar(columns, axis_xy, body_height, config: DescriptorConfig):
+    """Points in vertical columns: x, y (...,) m and levels z (..., L) m ->
+    per column azimuth (rad), radius / H and inside the radius, (...,); per level
+    the height coordinate in bins and inside the height, (..., L)."""
+    x, y, z = columns
+    dx, dy = x - axis_xy[0], y - axis_xy[1]
     r = jnp.sqrt(dx * dx + dy * dy + 1e-12)  # written out: XLA's CPU reduces tiny axes slowly
     top = config.height_factor * body_height
-    dz = points[:, 2] - config.floor
-    inside = (dz >= 0) & (dz < top) & (r < config.radius_factor * body_height)
-    return dz / top * config.n_height, fast_atan2(dy, dx), r / body_height, inside
+    dz = z - config.floor
+    return (fast_atan2(dy, dx), r / body_height, r < config.radius_factor * body_height,
+            dz / top * config.n_height, (dz >= 0) & (dz < top))
 
 
 def _normalise(count, radius_sum):
@@ -84,29 +92,58 @@ def _normalise(count, radius_sum):
     return jnp.concatenate([frac, mean_r])
 
 
+def _column_sums(columns, weights, axis_xy, body_height, config: DescriptorConfig,
+                 n_az: int, azimuth_bin):
+    """Per-bin sums of weights and of weight * radius / H over points in vertical
+    columns (`_polar`), weights (..., L); azimuth_bin(phi) -> int32 bin in [0, n_az).
+    Returns 2 x (n_height * n_az,), height-major.
+
+    Polar coordinates are computed once per column and a column's weights summed per
+    height bin before one scatter per column (on XLA's CPU both are costly per element).
+    """
+    phi, rn, in_r, hc, in_z = _polar(columns, axis_xy, body_height, config)
+    nh = config.n_height
+    h = jnp.clip(jnp.floor(hc), 0, nh - 1).astype(jnp.int32)
+    w = jnp.where(in_z, weights, 0).astype(hc.dtype)
+    per_h = jnp.stack([sum(jnp.where(h[..., l] == k, w[..., l], 0) for l in range(w.shape[-1]))
+                       for k in range(nh)], -1)
+    per_h = jnp.where(in_r[..., None], per_h, 0)
+    a = jnp.broadcast_to(azimuth_bin(phi), per_h.shape[:-1]).reshape(-1)
+    sums = jnp.zeros((n_az, 2 * nh), hc.dtype).at[a].add(
+        jnp.concatenate([per_h, per_h * rn[..., None]], -1).reshape(-1, 2 * nh))
+    return sums[:, :nh].T.reshape(-1), sums[:, nh:].T.reshape(-1)
+
+
+def _bin_sums(columns, weights, axis_xy, body_height, theta, config: DescriptorConfig):
+    """`bin_sums` (hard) of points in columns (`_polar`), weights (..., L)."""
+    na = config.n_azimuth
+    return _column_sums(columns, weights, axis_xy, body_height, config, na, lambda phi: (
+        jnp.floor((phi + theta) * (na / (2 * jnp.pi))).astype(jnp.int32) % na))
+
+
 def bin_sums(points, weights, axis_xy, body_height, theta=0.0, *,
              config: DescriptorConfig = DescriptorConfig(), soft: bool = False):
     """Per-bin sums of weights and of weight * radius / H: (M, 3), (M,) -> 2 x (n_bins,)."""
-    hc, phi, rn, inside = _polar(points, axis_xy, body_height, config)
-    w = jnp.where(inside, weights, 0).astype(hc.dtype)
+    if not soft:
+        return _bin_sums(_columns(points), weights[:, None], axis_xy, body_height, theta,
+                         config)
+    phi, rn, in_r, hc, in_z = _polar(_columns(points), axis_xy, body_height, config)
+    hc = hc[:, 0]
+    w = jnp.where(in_r & in_z[:, 0], weights, 0).astype(hc.dtype)
     nh, na = config.n_height, config.n_azimuth
     ac = (phi + theta) * (na / (2 * jnp.pi))   # azimuth in bins, not yet wrapped
     count = jnp.zeros(nh * na, hc.dtype)
     rsum = jnp.zeros(nh * na, hc.dtype)
-    if soft:
-        hu, au = hc - 0.5, ac - 0.5
-        h0, a0 = jnp.floor(hu), jnp.floor(au)
-        fh, fa = hu - h0, au - a0
-        for hi, wh in [(h0, 1 - fh), (h0 + 1, fh)]:
-            for ai, wa in [(a0, 1 - fa), (a0 + 1, fa)]:
-                b = jnp.clip(hi, 0, nh - 1).astype(jnp.int32) * na + ai.astype(jnp.int32) % na
-                ww = w * wh * wa
-                count = count.at[b].add(ww)
-                rsum = rsum.at[b].add(ww * rn)
-        return count, rsum
-    b = (jnp.clip(jnp.floor(hc), 0, nh - 1).astype(jnp.int32) * na
-         + jnp.floor(ac).astype(jnp.int32) % na)
-    return count.at[b].add(w), rsum.at[b].add(w * rn)
+    hu, au = hc - 0.5, ac - 0.5
+    h0, a0 = jnp.floor(hu), jnp.floor(au)
+    fh, fa = hu - h0, au - a0
+    for hi, wh in [(h0, 1 - fh), (h0 + 1, fh)]:
+        for ai, wa in [(a0, 1 - fa), (a0 + 1, fa)]:
+            b = jnp.clip(hi, 0, nh - 1).astype(jnp.int32) * na + ai.astype(jnp.int32) % na
+            ww = w * wh * wa
+            count = count.at[b].add(ww)
+            rsum = rsum.at[b].add(ww * rn)
+    return count, rsum
 
 
 def descriptor(points, weights, axis_xy, body_height, theta=0.0, *,
@@ -127,17 +164,21 @@ def descriptors(points, weights, axis_xy, body_height, thetas, *,
                                           config=config, soft=soft))(thetas)
 
 
+def _fine_sums(columns, weights, axis_xy, body_height, subdivisions: int,
+               config: DescriptorConfig):
+    """`fine_histogram` of points in columns (`_polar`), weights (..., L)."""
+    nh, ns = config.n_height, config.n_azimuth * subdivisions
+    count, rsum = _column_sums(columns, weights, axis_xy, body_height, config, ns, lambda phi: (
+        jnp.clip(jnp.floor(jnp.mod(phi, 2 * jnp.pi) / (2 * jnp.pi) * ns), 0, ns - 1)
+        .astype(jnp.int32)))
+    return count.reshape(nh, ns), rsum.reshape(nh, ns)
+
+
 def fine_histogram(points, weights, axis_xy, body_height, subdivisions: int, *,
                    config: DescriptorConfig = DescriptorConfig()):
     """Per-bin sums on azimuth sub-bins: -> count, radius sum, each (n_height, n_azimuth * s)."""
-    hc, phi, rn, inside = _polar(points, axis_xy, body_height, config)
-    w = jnp.where(inside, weights, 0).astype(hc.dtype)
-    nh, ns = config.n_height, config.n_azimuth * subdivisions
-    a = jnp.clip(jnp.floor(jnp.mod(phi, 2 * jnp.pi) / (2 * jnp.pi) * ns), 0, ns - 1)
-    b = (jnp.clip(jnp.floor(hc), 0, nh - 1) * ns + a).astype(jnp.int32)
-    count = jnp.zeros(nh * ns, hc.dtype).at[b].add(w).reshape(nh, ns)
-    rsum = jnp.zeros(nh * ns, hc.dtype).at[b].add(w * rn).reshape(nh, ns)
-    return count, rsum
+    return _fine_sums(_columns(points), weights[:, None], axis_xy, body_height, subdivisions,
+                      config)
 
 
 def shifted_descriptors(count, radius_sum, steps, *,
@@ -161,7 +202,8 @@ def shifted_descriptors(count, radius_sum, steps, *,
 
 def surface_points(p: carve.CarvePlan, hull: carve.SparseHull):
     """The hull's surface voxels as a fixed-size list: (M, 3) m centres, (M,) bool."""
-    centres = carve.voxel_centres(p.grid, carve.slot_voxels(p, hull.slot_cell))
+    x, y, z = carve.slot_columns(p, hull.slot_cell)
+    centres = jnp.stack(jnp.broadcast_arrays(x[..., None], y[..., None], z), -1)
     return centres.reshape(-1, 3), carve.surface(p, hull).reshape(-1)
 
 
@@ -170,8 +212,10 @@ SLOT_CHUNK = 256
 
 
 def surface_sums(p: carve.CarvePlan, hull: carve.SparseHull, sums_of, init):
-    """Accumulate `sums_of(points (M, 3) m, weights (M,))` over the hull's surface
-    voxels, `SLOT_CHUNK` cell slots at a time and over the slots in use only.
+    """Accumulate `sums_of(columns, weights)` over the hull's surface voxels,
+    `SLOT_CHUNK` cell slots at a time and over the slots in use only; columns: the
+    voxel centres of the slots' cells (`carve.slot_columns`, metres), weights: (K, b,
+    b, b) 1 for a surface voxel, 0 otherwise.
 
     The fixed cell lists are sized for the largest hulls; a `lax.while_loop` over the
     used chunks makes the cost follow the hull, not the lists. `init` is the zero of
@@ -180,7 +224,7 @@ def surface_sums(p: carve.CarvePlan, hull: carve.SparseHull, sums_of, init):
     """
     C = SLOT_CHUNK
     S = hull.slot_cell.shape[0]
-    slot_of_cell = carve.slot_index(hull)
+    words = carve.packed_surface(p, hull)
     n_p = jnp.minimum(hull.n_partial, p.max_partial)
     n_b = jnp.minimum(hull.n_boundary, p.max_boundary)
     k_p, k_b = (n_p + C - 1) // C, (n_b + C - 1) // C
@@ -191,9 +235,8 @@ def surface_sums(p: carve.CarvePlan, hull: carve.SparseHull, sums_of, init):
         slots = start + jnp.arange(C, dtype=jnp.int32)
         used = jnp.where(k < k_p, slots < n_p, slots < p.max_partial + n_b)
         slots = jnp.minimum(slots, S - 1)
-        surf = carve.surface_of_slots(p, hull, slot_of_cell, slots) & used[:, None, None, None]
-        pts = carve.voxel_centres(p.grid, carve.slot_voxels(p, hull.slot_cell[slots]))
-        new = sums_of(pts.reshape(-1, 3), surf.reshape(-1))
+        surf = carve.unpack(jnp.where(used[:, None], words[slots], 0), p.block)
+        new = sums_of(carve.slot_columns(p, hull.slot_cell[slots]), surf)
         return k + 1, jax.tree.map(jnp.add, acc, new)
 
     return jax.lax.while_loop(lambda c: c[0] < k_p + k_b, body, (jnp.int32(0), init))[1]
@@ -204,8 +247,8 @@ def hull_fine_histogram(p: carve.CarvePlan, hull: carve.SparseHull, axis_xy, bod
     """`fine_histogram` of the hull's surface voxels, over the used cell slots only."""
     shape = (config.n_height, config.n_azimuth * subdivisions)
     zero = jnp.zeros(shape, jnp.float32)
-    return surface_sums(p, hull, lambda pts, w: fine_histogram(
-        pts, w, axis_xy, body_height, subdivisions, config=config), (zero, zero))
+    return surface_sums(p, hull, lambda cols, w: _fine_sums(
+        cols, w, axis_xy, body_height, subdivisions, config), (zero, zero))
 
 
 def hull_descriptors(p: carve.CarvePlan, silhouettes, body_height, thetas, *,
@@ -220,10 +263,17 @@ def hull_descriptors(p: carve.CarvePlan, silhouettes, body_height, thetas, *,
     if soft:   # differentiable in theta: every slot, no while loop
         pts, w = surface_points(p, hull)
         return descriptors(pts, w, axis, body_height, thetas, config=config, soft=True), hull, axis
+    return surface_descriptors(p, hull, axis, body_height, thetas, config=config), hull, axis
+
+
+def surface_descriptors(p: carve.CarvePlan, hull: carve.SparseHull, axis_xy, body_height,
+                        thetas, *, config: DescriptorConfig = DescriptorConfig()):
+    """`descriptors` (hard) of the hull's surface voxels, over the used cell slots only:
+    (T,) rad -> (T, 2 n_bins)."""
     zero = jnp.zeros((thetas.shape[0], config.n_bins), jnp.float32)
-    count, rsum = surface_sums(p, hull, lambda pts, w: jax.vmap(
-        lambda th: bin_sums(pts, w, axis, body_height, th, config=config))(thetas), (zero, zero))
-    return jax.vmap(_normalise)(count, rsum), hull, axis
+    count, rsum = surface_sums(p, hull, lambda cols, w: jax.vmap(
+        lambda th: _bin_sums(cols, w, axis_xy, body_height, th, config))(thetas), (zero, zero))
+    return jax.vmap(_normalise)(count, rsum)
 
 
 def rotate_bins(desc, k: int, config: DescriptorConfig = DescriptorConfig()):

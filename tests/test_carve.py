@@ -57,6 +57,27 @@ def test_surface_and_median_match_dense_numpy(rig, grid):
                                atol=grid.voxel_size / 2 + 1e-6)
 
 
+@pytest.mark.parametrize("block", [2, 3, 5])
+def test_bit_packed_surface_for_other_blocks(block, rig):
+    grid = carve.Grid((-0.6, -0.6, 0.3), 0.02, (60, 60, 60))
+    sil = analytic.silhouettes(rig, analytic.TWO_SPHERES)
+    p = carve.plan(rig, grid, block=block, max_partial=24000, max_boundary=12000)
+    hull = carve.carve(p, jnp.asarray(sil))
+    carve.check_overflow(p, hull)
+    surf = np.asarray(carve.surface(p, hull)).reshape(-1)
+    vox = np.asarray(carve.slot_voxels(p, hull.slot_cell)).reshape(-1, 3)
+    listed = np.zeros(grid.shape, bool)
+    listed[tuple(vox[surf].T)] = True
+    expected = carve.dense_surface(np.asarray(carve.to_dense(p, hull)))
+    assert expected.sum() > 1000
+    np.testing.assert_array_equal(listed, expected)
+
+
+def test_block_too_large_for_the_packed_surface_is_rejected(rig):
+    with pytest.raises(ValueError, match="block 6"):
+        carve.plan(rig, carve.Grid((-0.6, -0.6, 0.3), 0.02, (60, 60, 60)), block=6)
+
+
 def test_hull_touching_the_grid_border_has_surface_there(rig):
     grid = carve.Grid((-0.2, -0.2, 0.6), 0.02, (20, 20, 20))   # inside the sphere
     sil = analytic.silhouettes(rig, [("sphere", (0, 0, 0.8), 0.6)])

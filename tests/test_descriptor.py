@@ -112,18 +112,19 @@ def test_hull_descriptors_equal_descriptor_of_dense_hull_surface(rig, grid):
     pts = centres[carve.dense_surface(dense)]
     occ = centres[dense]
     axis = np.array([np.sort(occ[:, k])[(len(occ) - 1) // 2] for k in range(2)])
-    thetas = jnp.asarray([0.013, 0.7, -2.0])   # not on a bin edge: voxels lie on 0, 45, 90 deg
+    # The hull's voxel centres are the grid's (float32), so voxels on bin edges (at 0, 45,
+    # 90 deg) fall on the same side as in the oracle.
+    thetas = jnp.asarray([0.0, 0.013, 0.7, -2.0])
     expected = D.descriptors(jnp.asarray(pts), jnp.ones(len(pts)), jnp.asarray(axis), H, thetas)
     p = carve.plan(rig, grid)
     got, _, got_axis = jax.jit(D.hull_descriptors)(p, jnp.asarray(sil), jnp.float32(H), thetas)
     np.testing.assert_allclose(np.asarray(got_axis), axis, atol=1e-5)
     np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-5)
-    # The tracker's path, one fine histogram (its bin edges pass through the voxel
-    # centres on the axis lines, which may fall on either side: totals exact, bins close).
+    # The tracker's path, one fine histogram.
     hull = carve.carve(p, jnp.asarray(sil))
     count, rsum = D.hull_fine_histogram(p, hull, jnp.asarray(axis, jnp.float32), H, 4)
     ref_count, ref_rsum = D.fine_histogram(jnp.asarray(pts, jnp.float32), jnp.ones(len(pts)),
                                            jnp.asarray(axis, jnp.float32), H, 4)
-    assert float(count.sum()) == float(ref_count.sum()) > 100
-    np.testing.assert_allclose(float(rsum.sum()), float(ref_rsum.sum()), rtol=1e-5)
-    assert np.abs(np.asarray(count) - np.asarray(ref_count)).sum() <= 0.02 * float(count.sum())
+    assert float(count.sum()) > 100
+    np.testing.assert_array_equal(np.asarray(count), np.asarray(ref_count))
+    np.testing.assert_allclose(np.asarray(rsum), np.asarray(ref_rsum), rtol=1e-5, atol=1e-6)
