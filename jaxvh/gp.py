@@ -1,7 +1,9 @@
 """Gaussian-process kernels and posteriors.
 
 A kernel is a small `equinox.Module` that writes `evaluate(x1, x2)` for ONE pair of
-points; the base class double-vmaps it into a matrix (the tinygp way). Positive
+points; the base class double-vmaps it into a matrix (the tinygp way). RBF and Linear
+also write their matrix directly, through matrix products: XLA's CPU is slow at the
+double-vmapped small-axis reductions and at their autodiff. Positive
 hyperparameters are stored as logs, so any real pytree leaf is a valid kernel and an
 unconstrained optimiser can move them.
 
@@ -70,6 +72,12 @@ class Kernel(eqx.Module):
         return Sum(self, other)
 
 
+def _squared_distances(A: jax.Array, B: jax.Array) -> jax.Array:
+    """|a - b|^2 = |a|^2 + |b|^2 - 2 a.b, clipped at 0 (rounding); (n, d), (m, d) -> (n, m)."""
+    r2 = jnp.sum(A * A, axis=1)[:, None] + jnp.sum(B * B, axis=1)[None, :] - 2 * (A @ B.T)
+    return jnp.maximum(r2, 0.0)
+
+
 class RBF(Kernel):
     """variance * exp(-|(x1 - x2) / lengthscale|^2 / 2); `lengthscale` () or (d,) (ARD)."""
 
@@ -84,6 +92,10 @@ class RBF(Kernel):
         r2 = jnp.sum(((x1 - x2) * jnp.exp(self.log_inv_lengthscale)) ** 2)
         return jnp.exp(self.log_variance) * jnp.exp(-0.5 * r2)
 
+    def __call__(self, X1, X2):
+        s = jnp.exp(self.log_inv_lengthscale)
+        return jnp.exp(self.log_variance) * jnp.exp(-0.5 * _squared_distances(X1 * s, X2 * s))
+
 
 class Linear(Kernel):
     """variance * x1 . x2."""
@@ -95,6 +107,9 @@ class Linear(Kernel):
 
     def evaluate(self, x1, x2):
         return jnp.exp(self.log_variance) * jnp.dot(x1, x2)
+
+    def __call__(self, X1, X2):
+        return jnp.exp(self.log_variance) * (X1 @ X2.T)
 
 
 class Bias(Kernel):
@@ -133,6 +148,9 @@ class Sum(Kernel):
     def evaluate(self, x1, x2):
         return self.k1.evaluate(x1, x2) + self.k2.evaluate(x1, x2)
 
+    def __call__(self, X1, X2):
+        return self.k1(X1, X2) + self.k2(X1, X2)
+
     def noise(self):
         return self.k1.noise() + self.k2.noise()
 
@@ -159,26 +177,26 @@ def _check_xy(X, Y) -> None:
 @jax.custom_vjp
 def _gaussian_energy(K: jax.Array, Y: jax.Array) -> jax.Array:
     """D/2 log|K| + 1/2 tr(K^-1 Y Y^T) for K (N, N) SPD, Y (N, D); ()."""
-    return _gaussian_energy_fwd(K, Y)[0]
+    L = cholesky(K)
+    A = jsl.solve_triangular(L, Y, lower=True)
+    return Y.shape[1] * jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * jnp.sum(A * A)
 
 
 def _gaussian_energy_fwd(K, Y):
+    # the gradient needs K^-1 whole, so one factor gives K^-1 and alpha = K^-1 Y is a
+    # matrix product (a triangular solve per right-hand side is far slower on XLA's CPU)
     L = cholesky(K)
-    A = jsl.solve_triangular(L, Y, lower=True)
-    value = Y.shape[1] * jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * jnp.sum(A * A)
-    return value, (L, A)
+    K_inv = jsl.cho_solve((L, True), jnp.eye(K.shape[0], dtype=K.dtype))
+    alpha = K_inv @ Y
+    value = Y.shape[1] * jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * jnp.sum(Y * alpha)
+    return value, (K_inv, alpha)
 
 
 def _gaussian_energy_bwd(res, g):
-    # d/dK = 1/2 (D K^-1 - alpha alpha^T) = 1/2 L^-T (D I - A A^T) L^-1, alpha = K^-1 Y:
-    # two triangular solves with the factor, instead of differentiating the Cholesky
-    L, A = res
-    N, D = A.shape
-    inner = D * jnp.eye(N, dtype=A.dtype) - A @ A.T
-    half = jsl.solve_triangular(L, inner, lower=True, trans=1)            # L^-T inner
-    dK = 0.5 * jsl.solve_triangular(L, half.T, lower=True, trans=1).T     # ... L^-1
-    dY = jsl.solve_triangular(L, A, lower=True, trans=1)                  # alpha
-    return g * dK, g * dY
+    # d/dK = 1/2 (D K^-1 - alpha alpha^T), d/dY = alpha: no autodiff through the Cholesky
+    K_inv, alpha = res
+    dK = 0.5 * (alpha.shape[1] * K_inv - alpha @ alpha.T)
+    return g * dK, g * alpha
 
 
 _gaussian_energy.defvjp(_gaussian_energy_fwd, _gaussian_energy_bwd)

@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -285,15 +286,18 @@ def _result_name(result) -> str:
     return "solver error"
 
 
-def _fn(dyn, args):
-    static, data, balanced, jitter = args
-    return objective(eqx.combine(dyn, static), data, balanced, jitter)
+def _fn(flat, args):
+    unravel, static, data, balanced, jitter = args
+    return objective(eqx.combine(unravel(flat), static), data, balanced, jitter)
 
 
 @eqx.filter_jit
 def _minimise(opt, dyn0, static, data, balanced, jitter, max_steps):
-    """One compiled solve; -> (y, f0, f, grad, steps, accepted steps, result)."""
-    args = (static, data, balanced, jitter)
-    sol = optx.minimise(_fn, opt, dyn0, args, max_steps=max_steps, throw=False)
-    return (sol.value, _fn(dyn0, args), sol.state.f_info.f, sol.state.f_info.grad,
-            sol.stats["num_steps"], sol.state.num_accepted_steps, sol.result)
+    """One compiled solve over the trainable leaves raveled into one vector (fewer,
+    larger operations per L-BFGS step); -> (y, f0, f, grad, steps, accepted, result)."""
+    flat0, unravel = jax.flatten_util.ravel_pytree(dyn0)
+    args = (unravel, static, data, balanced, jitter)
+    sol = optx.minimise(_fn, opt, flat0, args, max_steps=max_steps, throw=False)
+    return (unravel(sol.value), _fn(flat0, args), sol.state.f_info.f,
+            unravel(sol.state.f_info.grad), sol.stats["num_steps"],
+            sol.state.num_accepted_steps, sol.result)

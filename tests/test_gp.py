@@ -35,6 +35,14 @@ def test_kernel_matrix_matches_numpy(x64):
     np.testing.assert_allclose(gram, _np_cov(X, X) + 0.05 * np.eye(len(X)), rtol=1e-12)
 
 
+def test_kernel_matrix_form_matches_pairwise_evaluate(x64):
+    X, _ = _data()
+    Z = jnp.asarray(np.random.default_rng(3).normal(size=(4, 2)))
+    k = _kernel()
+    pairwise = jax.vmap(lambda x: k.cross(x, Z))(jnp.asarray(X))
+    np.testing.assert_allclose(k(jnp.asarray(X), Z), pairwise, rtol=1e-12)
+
+
 def test_gp_mean_and_variance_match_closed_form(x64):
     X, Y = _data()
     Z = np.random.default_rng(2).normal(size=(5, 2))
