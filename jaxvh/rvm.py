@@ -80,9 +80,17 @@ def _features(x, centres, lengthscale):
     return jnp.append(jnp.exp(-0.5 * r2 / lengthscale**2), 1.0).astype(x.dtype)
 
 
+def _squared_distances(A, B):
+    """|a - b|^2 = |a|^2 + |b|^2 - 2 a.b, clipped at 0 (rounding): one matrix product,
+    not an (N, K, D) difference array; (N, D), (K, D) -> (N, K)."""
+    r2 = jnp.sum(A * A, axis=1)[:, None] + jnp.sum(B * B, axis=1)[None, :] - 2 * (A @ B.T)
+    return jnp.maximum(r2, 0.0)
+
+
 def design_matrix(X, centres, lengthscale):
     """Phi with rows [RBF to each centre, 1]; (N, D), (K, D) -> (N, K + 1)."""
-    return jax.vmap(lambda x: _features(x, centres, lengthscale))(X)
+    rbf = jnp.exp(-0.5 * _squared_distances(X, centres) / lengthscale**2)
+    return jnp.concatenate([rbf, jnp.ones((X.shape[0], 1), rbf.dtype)], axis=1)
 
 
 class _State(NamedTuple):
@@ -138,15 +146,14 @@ def _covariance(pb, st):
 
 
 def _noise_update(pb, st):
-    """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then new statistics."""
-    B, M = st.S.shape[0], st.Q.shape[1]
-    used = st.slots < B
+    """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then new statistics.
+
+    gamma_i = 1 - alpha_i Sigma_ii = S_i / alpha_i on the active set (Sigma_ii =
+    1 / (alpha_i + s_i)), so the current S gives it without another factorisation."""
+    M = st.Q.shape[1]
     resid = (pb.TT - 2 * jnp.sum(st.mu * pb.PTp[st.slots])
              + jnp.sum(st.mu * (pb.Gp[st.slots][:, st.slots] @ st.mu)))
-    L = _factor(pb, st.slots, st.alpha, st.beta)
-    Linv = jsl.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
-    dSigma = jnp.sum(Linv * Linv, axis=0)                          # diag(H^-1)
-    gamma = jnp.where(used, 1.0 - jnp.append(st.alpha, 1.0)[st.slots] * dSigma, 0.0)
+    gamma = jnp.where(st.active, st.S / jnp.where(st.active, st.alpha, 1.0), 0.0)
     beta = M * jnp.maximum(pb.N - jnp.sum(gamma), 1.0) / jnp.maximum(resid, 1e-12 * pb.TT)
     mu, S, Q = _statistics(pb, st.slots, st.alpha, beta)
     return st._replace(beta=beta, mu=mu, S=S, Q=Q, it=st.it + 1,
@@ -194,8 +201,9 @@ def _basis_update(pb, st, alpha_max):
 
 
 @eqx.filter_jit
-def _solve(Phi, T, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
+def _solve(X, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
     N, M = T.shape
+    Phi = design_matrix(X, X, lengthscale)
     B = Phi.shape[1]
     G = Phi.T @ Phi
     PT = Phi.T @ T
@@ -250,7 +258,8 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
         if not np.all(np.isfinite(a)):
             raise ValueError(f"RVM {name} contains non-finite values")
     if lengthscale is None:
-        d2 = np.sum((X[:, None] - X[None]) ** 2, -1)
+        with jax.enable_x64(True):
+            d2 = np.asarray(_squared_distances(jnp.asarray(X), jnp.asarray(X)))
         lengthscale = float(np.sqrt(np.median(d2[np.triu_indices(len(X), 1)]) / 2))
     if not (np.isfinite(lengthscale) and lengthscale > 0):
         raise ValueError(f"RVM lengthscale must be finite and > 0, got {lengthscale}")
@@ -260,11 +269,9 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     y_scale = np.where(Y.std(0) > 0, Y.std(0), 1.0)
     out_dtype = jnp.zeros(()).dtype
     with jax.enable_x64(True):
-        Xj = jnp.asarray(X)
-        Phi = design_matrix(Xj, Xj, jnp.asarray(lengthscale))
         T = jnp.asarray((Y - y_mean) / y_scale)
-        st, Sigma, converged = _solve(Phi, T, capacity, max_iter, noise_every, tol, beta_tol,
-                                      alpha_max)
+        st, Sigma, converged = _solve(jnp.asarray(X), T, jnp.asarray(lengthscale), capacity,
+                                      max_iter, noise_every, tol, beta_tol, alpha_max)
         slots = np.asarray(st.slots)
         order = np.argsort(slots)
         order = order[slots[order] < B]                 # occupied slots by basis index

@@ -62,6 +62,11 @@ def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64
     C = beta * np.eye(30) - beta**2 * Phi @ np.linalg.solve(H, Phi.T)   # Woodbury of C^-1
     np.testing.assert_allclose(S, np.einsum("ni,nm,mi->i", Phi, C, Phi), rtol=1e-7)
     np.testing.assert_allclose(Q, Phi.T @ C @ T, rtol=1e-7, atol=1e-9)
+    # noise re-estimate: gamma_i = 1 - alpha_i Sigma_ii, taken from S in the update
+    gamma = 1.0 - alpha * np.diag(np.linalg.solve(H, np.eye(B)))
+    resid = np.sum((T - Phi @ np.linalg.solve(H, beta * PT)) ** 2)
+    new = rvm._noise_update(pb, st)
+    np.testing.assert_allclose(new.beta, 3 * (30 - gamma.sum()) / resid, rtol=1e-8)
 
 
 def test_rvm_fit_matches_closed_form_on_its_relevance_vectors(x64):
