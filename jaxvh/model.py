@@ -45,12 +45,14 @@ VERSION = 1
 class TrainConfig(NamedTuple):
     """latent_dim: d of the GPDM (and of M2's descriptor PCA); gpdm_steps: optimiser
     budget; balanced: B-GPDM weighting; pose_cumulative: variance kept by the pose
-    PCA; rvm_capacity: most active basis functions of each RVM."""
+    PCA (0.995, not the paper's 0.95: on the studio the 0.95 eigenspace alone costs
+    2.1-4.7 degrees, more than direct detection errs; chosen on validation subjects);
+    rvm_capacity: most active basis functions of each RVM."""
 
     latent_dim: int = 6
     gpdm_steps: int = 200
     balanced: bool = False
-    pose_cumulative: float = 0.95
+    pose_cumulative: float = 0.995
     rvm_capacity: int = 128
     descriptor: DescriptorConfig = DescriptorConfig()
 

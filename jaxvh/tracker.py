@@ -7,10 +7,12 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
 2. particle reliabilities c(x_i) = exp(-sigma_V^2(x_i) / w_particle) (10) and their
    descriptors f(x_i) = mu_V(x_i) (5);
 3. orientation: the hull's descriptor v^theta on a grid of `subdivisions` candidates
-   per azimuth bin (one fine histogram, exact shifts), theta-hat maximising the
-   reliability-weighted normalised cross-correlation with the f(x_i) within `window`
-   candidates of the last orientation; over the full circle against the training
-   descriptors at the first frame and whenever the track was lost;
+   per azimuth bin (one fine histogram, exact shifts), theta-hat within `window`
+   candidates of the last orientation (over the full circle at the first frame and
+   whenever the track was lost) maximising the normalised cross-correlation with the
+   nearest training descriptor (`orientation="training"`, the default, as M1-M3 do),
+   or, the paper's step 3, its reliability-weighted sum over the f(x_i)
+   (`orientation="particles"`; it drifts: see the README's Table 1 notes);
 4. v = v^theta-hat;
 5. per particle: carving (9) of v's radius half where r_rv < r_vh, penalty (8), and
    f^-1 of each carved descriptor; c(f^-1(v)) of the input with w_input;
@@ -54,11 +56,13 @@ from jaxvh.cameras import Rig
 from jaxvh.model import Model
 
 METHODS = ("M1", "M2", "M3", "M4", "M5")
+ORIENTATIONS = ("training", "particles")
 
 
 class Tracker(eqx.Module):
     """A model ready to track with one rig: the carving plan, the subject's height
-    body_height () m, and the static settings of the step."""
+    body_height () m, and the static settings of the step (orientation: how M4/M5
+    find theta-hat, one of ORIENTATIONS)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -68,6 +72,7 @@ class Tracker(eqx.Module):
     subdivisions: int = eqx.field(static=True, default=4)
     window: int = eqx.field(static=True, default=8)
     min_surface: int = eqx.field(static=True, default=50)
+    orientation: str = eqx.field(static=True, default="training")
 
     @property
     def n_candidates(self) -> int:
@@ -127,20 +132,23 @@ class Estimate(NamedTuple):
 def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5",
                  body_height: float | None = None, n_particles: int = 256,
                  subdivisions: int = 4, window: int = 8, min_surface: int = 50,
-                 sample_silhouettes=None, **plan_options) -> Tracker:
+                 orientation: str = "training", sample_silhouettes=None,
+                 **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
     sample_silhouettes: frames (each (C, H, W) bool) to size the carving's fixed cell
     lists from (`carve.sized_for`), for hulls larger than the defaults expect."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     if n_particles < 1 or subdivisions < 1 or window < 0:
         raise ValueError("n_particles and subdivisions must be >= 1 and window >= 0")
     p = carve.plan(rig, grid, **plan_options)
     if sample_silhouettes is not None:
         p = carve.sized_for(p, sample_silhouettes)
     tracker = Tracker(model, p, jnp.float32(model.body_height), method, n_particles,
-                      subdivisions, window, min_surface)
+                      subdivisions, window, min_surface, orientation)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -282,10 +290,11 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     if tracker.method in ("M4", "M5"):
         f = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(particles)
         c = jax.vmap(lambda x: c_of(x, params.w_particle))(particles)
-        scores = jax.vmap(lambda v: jnp.sum(c * jax.vmap(lambda g: _ncc(v, g))(f)))(V)
-        tracked_step = _choose_orientation(tracker, V, scores, False, state.lost,
-                                           state.theta_step)
-        theta_step = jnp.where(use_training, train_step, tracked_step)
+        if tracker.orientation == "particles":
+            scores = jax.vmap(lambda v: jnp.sum(c * jax.vmap(lambda g: _ncc(v, g))(f)))(V)
+            tracked_step = _choose_orientation(tracker, V, scores, False, state.lost,
+                                               state.theta_step)
+            theta_step = jnp.where(use_training, train_step, tracked_step)
     theta_step = jnp.where(valid, theta_step, state.theta_step)
     v = V[theta_step]
     x_in, _ = rvm.predict(model.inverse_map, v)

@@ -21,11 +21,14 @@ def _run(tr, params, seq, frames, key=0):
     return jax.tree.map(lambda *a: np.stack(a), *out)
 
 
-@pytest.mark.parametrize("method", tracker.METHODS)
-def test_every_method_tracks_without_nan_and_finds_the_heading(method, trained, test_seq):
+@pytest.mark.parametrize("method, orientation",
+                         [(m, "training") for m in tracker.METHODS] + [("M5", "particles")])
+def test_every_method_tracks_without_nan_and_finds_the_heading(method, orientation, trained,
+                                                               test_seq):
     _, m, _ = trained
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method=method,
-                              body_height=test_seq.subject.height, n_particles=64)
+                              body_height=test_seq.subject.height, n_particles=64,
+                              orientation=orientation)
     frames = [test_seq.frame_silhouettes(t) for t in range(test_seq.n_frames)]
     est = _run(tr, tracker.default_params(), test_seq, frames)
     assert np.all(np.isfinite(est.joint_angles)) and est.valid.all()
@@ -93,6 +96,8 @@ def test_bad_tracker_settings_are_rejected(trained, test_seq):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M9")
     with pytest.raises(ValueError, match="method"):
         tracker.with_method(tracker.make_tracker(m, test_seq.rig, test_seq.grid), "M0")
+    with pytest.raises(ValueError, match="orientation"):
+        tracker.make_tracker(m, test_seq.rig, test_seq.grid, orientation="compass")
     with pytest.raises(ValueError, match="body_height"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=17.0)
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, n_particles=8)
