@@ -183,8 +183,8 @@ def _gaussian_energy(K: jax.Array, Y: jax.Array) -> jax.Array:
 
 
 def _gaussian_energy_fwd(K, Y):
-    # the gradient needs K^-1 whole, so one factor gives K^-1 and alpha = K^-1 Y is a
-    # matrix product (a triangular solve per right-hand side is far slower on XLA's CPU)
+    # the gradient needs K^-1 whole: one factor gives K^-1, then alpha = K^-1 Y is a
+    # matrix product instead of two more triangular solves
     L = cholesky(K)
     K_inv = jsl.cho_solve((L, True), jnp.eye(K.shape[0], dtype=K.dtype))
     alpha = K_inv @ Y
