@@ -33,6 +33,7 @@ __all__ = [
     "cholesky",
     "condition",
     "log_marginal_likelihood",
+    "squared_distances",
 ]
 
 DEFAULT_JITTER = 1e-6
@@ -72,7 +73,7 @@ class Kernel(eqx.Module):
         return Sum(self, other)
 
 
-def _squared_distances(A: jax.Array, B: jax.Array) -> jax.Array:
+def squared_distances(A: jax.Array, B: jax.Array) -> jax.Array:
     """|a - b|^2 = |a|^2 + |b|^2 - 2 a.b, clipped at 0 (rounding); (n, d), (m, d) -> (n, m)."""
     r2 = jnp.sum(A * A, axis=1)[:, None] + jnp.sum(B * B, axis=1)[None, :] - 2 * (A @ B.T)
     return jnp.maximum(r2, 0.0)
@@ -94,7 +95,7 @@ class RBF(Kernel):
 
     def __call__(self, X1, X2):
         s = jnp.exp(self.log_inv_lengthscale)
-        return jnp.exp(self.log_variance) * jnp.exp(-0.5 * _squared_distances(X1 * s, X2 * s))
+        return jnp.exp(self.log_variance) * jnp.exp(-0.5 * squared_distances(X1 * s, X2 * s))
 
 
 class Linear(Kernel):

@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
+from jaxvh import gp
+
 __all__ = ["RVM", "FitInfo", "design_matrix", "fit", "predict"]
 
 
@@ -80,16 +82,9 @@ def _features(x, centres, lengthscale):
     return jnp.append(jnp.exp(-0.5 * r2 / lengthscale**2), 1.0).astype(x.dtype)
 
 
-def _squared_distances(A, B):
-    """|a - b|^2 = |a|^2 + |b|^2 - 2 a.b, clipped at 0 (rounding): one matrix product,
-    not an (N, K, D) difference array; (N, D), (K, D) -> (N, K)."""
-    r2 = jnp.sum(A * A, axis=1)[:, None] + jnp.sum(B * B, axis=1)[None, :] - 2 * (A @ B.T)
-    return jnp.maximum(r2, 0.0)
-
-
 def design_matrix(X, centres, lengthscale):
     """Phi with rows [RBF to each centre, 1]; (N, D), (K, D) -> (N, K + 1)."""
-    rbf = jnp.exp(-0.5 * _squared_distances(X, centres) / lengthscale**2)
+    rbf = jnp.exp(-0.5 * gp.squared_distances(X, centres) / lengthscale**2)
     return jnp.concatenate([rbf, jnp.ones((X.shape[0], 1), rbf.dtype)], axis=1)
 
 
@@ -259,7 +254,7 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
             raise ValueError(f"RVM {name} contains non-finite values")
     if lengthscale is None:
         with jax.enable_x64(True):
-            d2 = np.asarray(_squared_distances(jnp.asarray(X), jnp.asarray(X)))
+            d2 = np.asarray(gp.squared_distances(jnp.asarray(X), jnp.asarray(X)))
         lengthscale = float(np.sqrt(np.median(d2[np.triu_indices(len(X), 1)]) / 2))
     if not (np.isfinite(lengthscale) and lengthscale > 0):
         raise ValueError(f"RVM lengthscale must be finite and > 0, got {lengthscale}")

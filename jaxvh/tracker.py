@@ -206,13 +206,15 @@ def _observe(tracker: Tracker, silhouettes):
     return V, jnp.sum(count) >= tracker.min_surface, hull.overflow
 
 
-def _choose_orientation(tracker: Tracker, V, scores_tracked, use_training, lost, prev_step):
-    """Index of the best orientation candidate: scores against the training
-    descriptors (`use_training`) or `scores_tracked`; over the full circle when
-    lost, else within `window` candidates of `prev_step`."""
+def _training_scores(tracker: Tracker, V):
+    """Each candidate's best cross-correlation with a training descriptor; (T, D) -> (T,)."""
     train = tracker.model.train_descriptors
-    scores_train = jnp.max(jax.vmap(lambda v: jax.vmap(lambda t: _ncc(v, t))(train))(V), axis=1)
-    scores = jnp.where(use_training, scores_train, scores_tracked)
+    return jnp.max(jax.vmap(lambda v: jax.vmap(lambda t: _ncc(v, t))(train))(V), axis=1)
+
+
+def _choose_orientation(tracker: Tracker, scores, lost, prev_step):
+    """Index of the best of the candidates' scores (T,): over the full circle when
+    lost, else within `window` candidates of `prev_step`."""
     n = tracker.n_candidates
     dist = jnp.abs((jnp.arange(n) - prev_step + n // 2) % n - n // 2)
     allowed = lost | (dist <= tracker.window)
@@ -249,7 +251,7 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
 
 def _seed(tracker, params, state, silhouettes):
     V, valid, _ = _observe(tracker, silhouettes)
-    step_idx = _choose_orientation(tracker, V, jnp.zeros(V.shape[0]), True, True, 0)
+    step_idx = _choose_orientation(tracker, _training_scores(tracker, V), True, 0)
     key, sub = jax.random.split(state.key)
     particles, _ = _seeded(tracker, params, sub, V[step_idx])
     return state._replace(key=key, particles=jnp.where(valid, particles, state.particles),
@@ -279,7 +281,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     # When lost, the orientation comes from the training descriptors and the particles
     # are re-seeded around f^-1 of that view, so f(x_i) and c(x_i) are needed once.
     use_training = state.lost | (tracker.method in ("M1", "M2", "M3"))
-    train_step = _choose_orientation(tracker, V, jnp.zeros(V.shape[0]), True, state.lost,
+    train_step = _choose_orientation(tracker, _training_scores(tracker, V), state.lost,
                                      state.theta_step)
     seeds, _ = _seeded(tracker, params, k_seed, V[train_step])
     reseed = state.lost & valid
@@ -292,8 +294,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         c = jax.vmap(lambda x: c_of(x, params.w_particle))(particles)
         if tracker.orientation == "particles":
             scores = jax.vmap(lambda v: jnp.sum(c * jax.vmap(lambda g: _ncc(v, g))(f)))(V)
-            tracked_step = _choose_orientation(tracker, V, scores, False, state.lost,
-                                               state.theta_step)
+            tracked_step = _choose_orientation(tracker, scores, state.lost, state.theta_step)
             theta_step = jnp.where(use_training, train_step, tracked_step)
     theta_step = jnp.where(valid, theta_step, state.theta_step)
     v = V[theta_step]
