@@ -32,8 +32,10 @@ __all__ = [
     "White",
     "cholesky",
     "condition",
+    "inverse_and_logdet",
     "log_marginal_likelihood",
     "squared_distances",
+    "triangular_inverse",
 ]
 
 DEFAULT_JITTER = 1e-6
@@ -161,6 +163,31 @@ def cholesky(K: jax.Array) -> jax.Array:
     return jnp.linalg.cholesky(K)
 
 
+def triangular_inverse(L: jax.Array, block: int = 48) -> jax.Array:
+    """Inverse of a lower-triangular L by halves, [[A, 0], [B, C]]^-1 =
+    [[A^-1, 0], [-C^-1 B A^-1, C^-1]], with triangular solves only on blocks of at most
+    `block` rows: matrix products are ~4x faster per flop on XLA's CPU than a
+    triangular solve against I, which also does 3x the flops; (n, n) -> (n, n)."""
+    n = L.shape[0]
+    if n <= block:
+        return jax.lax.linalg.triangular_solve(L, jnp.eye(n, dtype=L.dtype), left_side=True,
+                                               lower=True)
+    h = n // 2
+    A_inv = triangular_inverse(L[:h, :h], block)
+    C_inv = triangular_inverse(L[h:, h:], block)
+    return jnp.block([[A_inv, jnp.zeros((h, n - h), L.dtype)],
+                      [-(C_inv @ (L[h:, :h] @ A_inv)), C_inv]])
+
+
+def inverse_and_logdet(K: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """K^-1 and log|K| of a symmetric positive-definite K through its Cholesky factor,
+    K^-1 = L^-T L^-1 (LAPACK's potri, which JAX does not expose); NaN if K is not
+    positive definite; (n, n) -> ((n, n), ())."""
+    L = jax.lax.linalg.cholesky(K, symmetrize_input=False)
+    U = triangular_inverse(L).T
+    return U @ U.T, 2 * jnp.sum(jnp.log(jnp.diagonal(L)))
+
+
 def _is_concrete(a) -> bool:
     return not isinstance(a, jax.core.Tracer)
 
@@ -178,18 +205,14 @@ def _check_xy(X, Y) -> None:
 @jax.custom_vjp
 def _gaussian_energy(K: jax.Array, Y: jax.Array) -> jax.Array:
     """D/2 log|K| + 1/2 tr(K^-1 Y Y^T) for K (N, N) SPD, Y (N, D); ()."""
-    L = cholesky(K)
-    A = jsl.solve_triangular(L, Y, lower=True)
-    return Y.shape[1] * jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * jnp.sum(A * A)
+    return _gaussian_energy_fwd(K, Y)[0]
 
 
 def _gaussian_energy_fwd(K, Y):
-    # the gradient needs K^-1 whole: one factor gives K^-1, then alpha = K^-1 Y is a
-    # matrix product instead of two more triangular solves
-    L = cholesky(K)
-    K_inv = jsl.cho_solve((L, True), jnp.eye(K.shape[0], dtype=K.dtype))
+    # the gradient needs K^-1 whole, and then alpha = K^-1 Y is a matrix product
+    K_inv, logdet = inverse_and_logdet(K)
     alpha = K_inv @ Y
-    value = Y.shape[1] * jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * jnp.sum(Y * alpha)
+    value = 0.5 * Y.shape[1] * logdet + 0.5 * jnp.sum(Y * alpha)
     return value, (K_inv, alpha)
 
 

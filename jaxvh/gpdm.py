@@ -35,6 +35,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+import threadpoolctl
 from tqdm.auto import tqdm
 
 from jaxvh import gp, pca
@@ -224,11 +225,13 @@ def _verbose(**kw):
     jax.debug.callback(_tick, kw["loss_last_accepted_step"][1])
 
 
-def _solver(name: str, rtol: float, atol: float):
+def _solver(name: str, rtol: float, atol: float, progress: bool):
+    # the tick is a host callback (~0.5 ms a step): compiled in only for a visible bar
+    verbose = _verbose if progress else False
     if name == "lbfgs":
-        return optx.LBFGS(rtol=rtol, atol=atol, verbose=_verbose)
+        return optx.LBFGS(rtol=rtol, atol=atol, verbose=verbose)
     if name == "bfgs":
-        return optx.BFGS(rtol=rtol, atol=atol, verbose=_verbose)
+        return optx.BFGS(rtol=rtol, atol=atol, verbose=verbose)
     raise ValueError(f"solver must be 'lbfgs' or 'bfgs', got {name!r}")
 
 
@@ -249,15 +252,19 @@ def fit(V, d: int = 6, *, balanced: bool = False, max_steps: int = 200, solver: 
     if not (isinstance(max_steps, int) and max_steps >= 0):
         raise ValueError(f"max_steps must be an int >= 0, got {max_steps!r}")
     out_dtype = jnp.zeros(()).dtype
-    with jax.enable_x64(True):
+    # one BLAS thread: OpenBLAS's pool (the Cholesky factors, the small triangular
+    # solves, the initial PCA) and XLA's threads otherwise contend for the cores
+    # (measured on the 2-core benchmark machine: 1.9 -> 1.3 s)
+    with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
         data = prepare(V)
         params = init_params(data, d)
         dyn0, static = eqx.partition(params, _trainable(params))
         bar = tqdm(total=max_steps, desc="GPDM fit", disable=not progress, leave=False)
         _BAR.append(bar)
         try:
-            y, f0, f, grad, steps, accepted, result = _minimise(
-                _solver(solver, rtol, atol), dyn0, static, data, balanced, jitter, max_steps)
+            y, f0, f, grad, steps, accepted, result = jax.block_until_ready(_minimise(
+                _solver(solver, rtol, atol, progress), dyn0, static, data, balanced, jitter,
+                max_steps))
             f0, f = float(f0), float(f)
         finally:
             _BAR.remove(bar)
@@ -270,8 +277,11 @@ def fit(V, d: int = 6, *, balanced: bool = False, max_steps: int = 200, solver: 
         if not f < f0:
             raise GPDMFitError(f"GPDM fit did not decrease the objective ({f0:.6g} -> {f:.6g}) "
                                f"in {int(steps)} steps ({message})")
-        model = posterior(eqx.combine(y, static), data, jitter)
-        return model.astype(out_dtype), info
+        model = _posterior(eqx.combine(y, static), data, jitter)
+        return jax.block_until_ready(model.astype(out_dtype)), info
+
+
+_posterior = eqx.filter_jit(posterior)
 
 
 _MESSAGES = {"successful": "converged", "nonlinear_max_steps_reached": "step budget reached",

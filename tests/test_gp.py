@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 from jax.test_util import check_grads
 
 from jaxvh import gp
@@ -79,6 +80,34 @@ def test_gp_log_marginal_likelihood_grad_matches_finite_differences(x64):
 
     check_grads(f, (_kernel(), jnp.asarray(X), jnp.asarray([0.3, -0.2, 0.1])), order=2,
                 modes=["rev"], eps=1e-4)
+
+
+@pytest.mark.parametrize("n", [1, 48, 49, 128, 301])
+def test_triangular_inverse_matches_numpy(x64, n):
+    rng = np.random.default_rng(n)
+    L = np.tril(rng.normal(size=(n, n))) + 3 * np.eye(n)
+    got = jax.jit(gp.triangular_inverse)(jnp.asarray(L))
+    expected = scipy.linalg.solve_triangular(L, np.eye(n), lower=True)     # LAPACK substitution
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-12 * np.abs(expected).max())
+    assert np.all(np.triu(np.asarray(got), 1) == 0)
+
+
+@pytest.mark.parametrize("n", [1, 30, 48, 49, 97, 299])
+def test_inverse_and_logdet_match_numpy(x64, n):
+    # n > 48 takes the blocked triangular inverse, odd n splits unevenly
+    rng = np.random.default_rng(n)
+    A = rng.normal(size=(n, n + 3))
+    K = A @ A.T / n + 1e-3 * np.eye(n)
+    K_inv, logdet = jax.jit(gp.inverse_and_logdet)(jnp.asarray(K))
+    np.testing.assert_allclose(K_inv, np.linalg.inv(K), rtol=1e-9, atol=1e-9 * np.abs(K_inv).max())
+    np.testing.assert_allclose(logdet, np.linalg.slogdet(K)[1], rtol=1e-11, atol=1e-10)
+
+
+def test_inverse_and_logdet_nan_when_not_positive_definite(x64):
+    K = np.eye(60)
+    K[30, 30] = -1.0
+    K_inv, logdet = gp.inverse_and_logdet(jnp.asarray(K))
+    assert not np.isfinite(logdet) and np.isnan(np.asarray(K_inv)).any()
 
 
 def test_posterior_casts_to_float32_for_tracking(x64):
