@@ -11,7 +11,8 @@ optimum alpha_i = s_i^2 / (mean_m q_im^2 - s_i)).
 Fitted by Tipping & Faul's fast marginal-likelihood method (AISTATS 2003): each
 iteration adds, re-estimates or deletes the one basis function that raises the
 marginal likelihood most and recomputes the posterior statistics from a Cholesky
-factor of the active set (never an explicit inverse); every `noise_every`
+factor of the active set (H^-1 is never formed: Tipping & Faul's rank-one updates
+of it drift within a few steps on these ill-conditioned H); every `noise_every`
 iterations beta is re-estimated. Pruning is a mask over the B basis functions and the posterior
 lives in a fixed number of slots (`capacity`), so every shape is static and the
 whole fit is one `lax.while_loop`. It stops when the best of all candidate actions
@@ -29,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
+import threadpoolctl
 
 from jaxvh import gp
 
@@ -112,22 +114,27 @@ class _Problem(NamedTuple):
 
 
 def _factor(pb, slots, alpha, beta):
-    """Lower Cholesky factor of H = A + beta Phi_a^T Phi_a on the slots; (C, C)."""
+    """Lower Cholesky factor of H = A + beta Phi_a^T Phi_a on the slots (identity on
+    free ones), and the rows Phi_a^T Phi it was built from; -> (C, C), (C, B + 1)."""
     B = pb.Gp.shape[0] - 1
-    used = slots < B
-    H = (jnp.diag(jnp.where(used, jnp.append(alpha, 1.0)[slots], 1.0))
-         + beta * pb.Gp[slots][:, slots])
-    return jnp.linalg.cholesky(H)
+    rows = pb.Gp[slots]
+    H = (jnp.diag(jnp.where(slots < B, jnp.append(alpha, 1.0)[slots], 1.0))
+         + beta * rows[:, slots])
+    return jax.lax.linalg.cholesky(H, symmetrize_input=False), rows
 
 
 def _statistics(pb, slots, alpha, beta):
     """Posterior mean on the slots (C, M) and S (B,), Q (B, M) of every basis function,
-    from a Cholesky factor of H: S = beta phi^T phi - beta^2 |L^-1 Phi_a^T phi|^2."""
+    from a Cholesky factor L of H: S = beta phi^T phi - beta^2 |L^-1 Phi_a^T phi|^2.
+    L^-1 (never H^-1) is formed blockwise (`gp.triangular_inverse`) and applied as
+    matrix products: with one BLAS thread a triangular solve against the (C, B)
+    right-hand side took 0.35 ms of the 0.65 ms an iteration cost."""
     B = pb.Gp.shape[0] - 1
-    L = _factor(pb, slots, alpha, beta)
-    W = jsl.solve_triangular(L, pb.Gp[slots, :B], lower=True)        # (C, B)
-    b = jsl.solve_triangular(L, pb.PTp[slots], lower=True)           # (C, M)
-    mu = beta * jsl.solve_triangular(L, b, lower=True, trans=1)
+    L, rows = _factor(pb, slots, alpha, beta)
+    L_inv = gp.triangular_inverse(L)
+    W = L_inv @ rows[:, :B]                                          # (C, B)
+    b = L_inv @ pb.PTp[slots]                                        # (C, M)
+    mu = beta * (L_inv.T @ b)
     S = beta * jnp.diagonal(pb.Gp)[:B] - beta**2 * jnp.sum(W * W, axis=0)
     Q = beta * pb.PTp[:B] - beta**2 * W.T @ b
     return mu, S, Q
@@ -136,7 +143,7 @@ def _statistics(pb, slots, alpha, beta):
 def _covariance(pb, st):
     """Posterior covariance of a weight column on the slots, zero on free ones; (C, C)."""
     u = (st.slots < pb.Gp.shape[0] - 1).astype(st.mu.dtype)
-    L = _factor(pb, st.slots, st.alpha, st.beta)
+    L, _ = _factor(pb, st.slots, st.alpha, st.beta)
     return jsl.cho_solve((L, True), jnp.eye(L.shape[0], dtype=L.dtype)) * u[:, None] * u[None, :]
 
 
@@ -231,7 +238,7 @@ def _solve(X, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, al
 
 
 def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter: int = 2000,
-        noise_every: int = 5, tol: float = 1e-4, beta_tol: float = 1e-4,
+        noise_every: int = 5, tol: float = 1e-3, beta_tol: float = 1e-4,
         alpha_max: float = 1e12) -> tuple[RVM, FitInfo]:
     """Fit a multivariate RVM, X (N, D) -> Y (N, M) or (N,), in float64.
 
@@ -263,7 +270,7 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     y_mean = Y.mean(0)
     y_scale = np.where(Y.std(0) > 0, Y.std(0), 1.0)
     out_dtype = jnp.zeros(()).dtype
-    with jax.enable_x64(True):
+    with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
         T = jnp.asarray((Y - y_mean) / y_scale)
         st, Sigma, converged = _solve(jnp.asarray(X), T, jnp.asarray(lengthscale), capacity,
                                       max_iter, noise_every, tol, beta_tol, alpha_max)
