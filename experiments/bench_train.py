@@ -11,7 +11,8 @@ steps; peer GPy GPLVM (RBF, Q = 6, optimize(max_iters=200)). RVM: descriptors (3
 output, same RBF width. Compile and steady-state times are reported separately
 (steady = the fastest of --repeat calls after the first, each timed after
 block_until_ready; the machine may be shared, the minimum is the least disturbed).
-Peers that are not installed (the `bench` extra) are skipped with a note.
+Our fits run with one BLAS thread (see gpdm.fit); GPy and fastrvm are timed both with
+their default BLAS threads and with one, and the faster counts. Peers that are not installed (the `bench` extra) are skipped with a note.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import threadpoolctl
 
 from jaxvh import gpdm, rvm
 
@@ -58,6 +60,15 @@ def best_of(repeat, fn, *args, **kw):
     """(result, fastest wall time) of `repeat` calls: the least disturbed by other load."""
     runs = [timed(fn, *args, **kw) for _ in range(repeat)]
     return runs[-1][0], min(t for _, t in runs)
+
+
+def peer_at_best(repeat, fn):
+    """A peer timed with its default BLAS threads and with one (as our fits run, see
+    gpdm.fit): (result, fastest, default-threads time, one-thread time)."""
+    result, default_s = best_of(repeat, fn)
+    with threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+        _, one_thread_s = best_of(repeat, fn)
+    return result, min(default_s, one_thread_s), default_s, one_thread_s
 
 
 def bench_gpdm(V, steps, repeat):
@@ -97,8 +108,10 @@ def bench_gpy(V, steps, repeat):
         m.optimize(max_iters=steps)
         return m
 
-    m, fit_s = best_of(repeat, run)
+    m, fit_s, default_s, one_thread_s = peer_at_best(repeat, run)
     return {"gpy_gplvm_fit_s": fit_s,
+            "gpy_gplvm_fit_default_threads_s": default_s,
+            "gpy_gplvm_fit_one_blas_thread_s": one_thread_s,
             "gpy_gplvm_final_objective": float(m.objective_function())}, None
 
 
@@ -137,11 +150,16 @@ def bench_peer(name, module, make, V, Z, Vt, Zt, repeat):
             models.append(est)
         return models
 
-    models, fit_s = best_of(repeat, run)
+    if repeat > 1:
+        models, fit_s, default_s, one_thread_s = peer_at_best(repeat, run)
+        times = {f"{name}_fit_default_threads_s": default_s,
+                 f"{name}_fit_one_blas_thread_s": one_thread_s}
+    else:                                   # EMRVR: minutes per run, default threads only
+        (models, fit_s), times = best_of(1, run), {}
     pred = np.stack([est.predict(Vt) for est in models], 1)
     n_rv = [len(getattr(est, "relevance_", getattr(est, "relevance_vectors_", [])))
             for est in models]
-    return {f"{name}_fit_s": fit_s,
+    return {f"{name}_fit_s": fit_s, **times,
             f"{name}_heldout_rmse": float(np.sqrt(np.mean((pred - Zt) ** 2))),
             f"{name}_relevance_vectors": n_rv}, None
 
@@ -155,19 +173,21 @@ def main():
     ap.add_argument("--repeat", type=int, default=3,
                     help="steady-state timings are the fastest of this many runs "
                          "(EMRVR runs once)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
     args = ap.parse_args()
     run_peers = set(args.peers.split(",")) if args.peers else set()
-    (Z, V), (Zt, Vt) = data()
-    res, notes = {"device": str(jax.devices()[0]), "N": V.shape[0], "D": V.shape[1], "d": 6}, []
+    (Z, V), (Zt, Vt) = data(args.seed)
+    res, notes = {"device": str(jax.devices()[0]), "seed": args.seed, "N": V.shape[0],
+                  "D": V.shape[1], "d": 6}, []
     r, model = bench_gpdm(V, args.steps, args.repeat)
     res.update(r)
-    res.update(bench_inverse_map(model, V, Vt))
     r, note = (bench_gpy(V, args.steps, args.repeat) if "gpy" in run_peers
                else ({}, "GPy GPLVM not requested"))
     res.update(r)
     notes += [note] if note else []
-    r, ls = bench_rvm(V, Z, Vt, Zt, args.repeat)
+    r, ls = bench_rvm(V, Z, Vt, Zt, args.repeat)       # first: its compile time is its own
     res.update(r)
+    res.update(bench_inverse_map(model, V, Vt))
     gamma = 1.0 / (2 * ls**2)
     peers = [
         ("fastrvm", "fastrvm",
@@ -195,12 +215,16 @@ def main():
         ("GPDM mu_V relative error (train)", "gpdm_recon_rel_err"),
         ("f^-1 relative error (train)", "finv_train_rel_err"),
         ("f^-1 held-out: dist to trajectory/step", "finv_heldout_dist_in_steps"),
-        ("GPy GPLVM fit (s)", "gpy_gplvm_fit_s"),
+        ("GPy GPLVM fit (s), the faster of", "gpy_gplvm_fit_s"),
+        ("  default BLAS threads", "gpy_gplvm_fit_default_threads_s"),
+        ("  one BLAS thread", "gpy_gplvm_fit_one_blas_thread_s"),
         ("RVM fit (steady, s)", "rvm_fit_s"), ("RVM compile (s)", "rvm_compile_s"),
         ("RVM relevance vectors", "rvm_relevance_vectors"), ("RVM iterations", "rvm_iterations"),
         ("RVM predict 256 queries (s)", "rvm_predict_256_s"),
         ("RVM held-out RMSE", "rvm_heldout_rmse"), ("RVM train RMSE", "rvm_train_rmse"),
-        ("fastrvm 6 fits (s)", "fastrvm_fit_s"), ("fastrvm held-out RMSE", "fastrvm_heldout_rmse"),
+        ("fastrvm 6 fits (s), the faster of", "fastrvm_fit_s"),
+        ("  default BLAS threads", "fastrvm_fit_default_threads_s"),
+        ("  one BLAS thread", "fastrvm_fit_one_blas_thread_s"), ("fastrvm held-out RMSE", "fastrvm_heldout_rmse"),
         ("fastrvm relevance vectors", "fastrvm_relevance_vectors"),
         ("sklearn-rvm EMRVR 6 fits (s)", "sklearn_rvm_fit_s"),
         ("sklearn-rvm held-out RMSE", "sklearn_rvm_heldout_rmse"),
@@ -214,6 +238,9 @@ def main():
     if res.get("gpy_gplvm_fit_s"):
         speedup = res["gpy_gplvm_fit_s"] / res["gpdm_fit_s"]
         print(f"  {'GPDM speed-up over GPy GPLVM':<36} {speedup:.2f}x")
+    if res.get("fastrvm_fit_s"):
+        speedup = res["fastrvm_fit_s"] / res["rvm_fit_s"]
+        print(f"  {'RVM speed-up over fastrvm':<36} {speedup:.2f}x")
     for note in notes:
         print("  note:", note)
     if args.json:
