@@ -67,6 +67,9 @@ def parse_args(argv):
                     help="subjects FIRST..FIRST+S-1 (e.g. 6 for validation subjects)")
     ap.add_argument("--frames", type=int, default=300, help="frames of every sequence")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--filter-seed", type=int, default=None,
+                    help="seed of the particle filters' random numbers (default: --seed); "
+                         "the studio and the models keep --seed")
     ap.add_argument("--out", type=Path, default=Path("table1"))
     ap.add_argument("--methods", default="M1,M2,M3,M4,M5")
     ap.add_argument("--cameras", default="8,4")
@@ -87,6 +90,8 @@ def parse_args(argv):
         ap.error(f"--cameras must be some of {synth.CAMERAS}")
     if a.subjects < 1 or a.first_subject < 1 or a.frames < 2 or a.particles < 1 or a.diagnose_every < 0:
         ap.error("--subjects, --particles >= 1, --frames >= 2, --diagnose-every >= 0")
+    if a.filter_seed is None:
+        a.filter_seed = a.seed
     fields = tracker.TrackerParams._fields
     try:
         a.params = {k: float(v) for k, v in (kv.split("=") for kv in a.params.split(",") if kv)}
@@ -210,12 +215,14 @@ def run(args) -> dict:
     # Tracks are cached under a tag of what they depend on: the detection methods
     # (M1-M3) use neither the particles nor the hyperparameters.
     tag_of = {meth: hashlib.sha1(json.dumps(
-        [args.seed, args.frames] + ([args.params, args.particles] if meth in ("M4", "M5")
-                                    else []), sort_keys=True).encode()).hexdigest()[:8]
+        [args.seed, args.frames]
+        + ([args.params, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
+        sort_keys=True).encode()).hexdigest()[:8]
         for meth in args.methods}
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
                          "first_subject": args.first_subject, "frames": args.frames,
-                         "seed": args.seed, "methods": args.methods, "cameras": args.cameras,
+                         "seed": args.seed, "filter_seed": args.filter_seed,
+                         "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
@@ -255,7 +262,7 @@ def run(args) -> dict:
                 seq = synth.generate(clip, clothing, 8, args.frames, s, args.seed)
             views = {c: (seq if c == 8 else evaluate.camera_subset(seq)) if seq else None
                      for c in args.cameras}
-            key = jax.random.fold_in(jax.random.PRNGKey(args.seed), s)
+            key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
             for (c, meth), tag in tags.items():
                 height = views[c].subject.height if seq else 1.0   # unused when cached
                 tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height))
@@ -318,7 +325,8 @@ def markdown(result: dict) -> str:
     first, last = cfg["first_subject"], cfg["first_subject"] + cfg["subjects"] - 1
     lines = ["# Table 1 on the studio: RMS joint-angle error (degrees), ours (paper)", "",
              f"Subjects {first}..{last} x {cfg['frames']} frames per motion, seed "
-             f"{cfg['seed']}, {cfg['particles']} particles; clips "
+             f"{cfg['seed']} (particle filters: {cfg.get('filter_seed', cfg['seed'])}), "
+             f"{cfg['particles']} particles; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
              + f"; tracker params {cfg['params']} (overrides: {cfg['param_overrides'] or 'none'}).",
              ""]

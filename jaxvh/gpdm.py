@@ -254,7 +254,7 @@ def fit(V, d: int = 6, *, balanced: bool = False, max_steps: int = 200, solver: 
     out_dtype = jnp.zeros(()).dtype
     # one BLAS thread: OpenBLAS's pool (the Cholesky factors, the small triangular
     # solves, the initial PCA) and XLA's threads otherwise contend for the cores
-    # (measured on the 2-core benchmark machine: 1.9 -> 1.3 s)
+    # (on the 2-core benchmark machine this alone took the fit from 1.9 to 1.5 s)
     with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
         data = prepare(V)
         params = init_params(data, d)
