@@ -159,8 +159,10 @@ class Sum(Kernel):
 
 
 def cholesky(K: jax.Array) -> jax.Array:
-    """Lower Cholesky factor of a (jittered) covariance; (n, n) -> (n, n)."""
-    return jnp.linalg.cholesky(K)
+    """Lower Cholesky factor of a (jittered) covariance, from its lower triangle (K is
+    symmetric by construction: no symmetrising pass); NaN if K is not positive
+    definite; (n, n) -> (n, n)."""
+    return jax.lax.linalg.cholesky(K, symmetrize_input=False)
 
 
 def triangular_inverse(L: jax.Array, block: int = 48) -> jax.Array:
@@ -183,7 +185,7 @@ def inverse_and_logdet(K: jax.Array) -> tuple[jax.Array, jax.Array]:
     """K^-1 and log|K| of a symmetric positive-definite K through its Cholesky factor,
     K^-1 = L^-T L^-1 (LAPACK's potri, which JAX does not expose); NaN if K is not
     positive definite; (n, n) -> ((n, n), ())."""
-    L = jax.lax.linalg.cholesky(K, symmetrize_input=False)
+    L = cholesky(K)
     U = triangular_inverse(L).T
     return U @ U.T, 2 * jnp.sum(jnp.log(jnp.diagonal(L)))
 
@@ -246,7 +248,7 @@ class GPPosterior(eqx.Module):
     """A GP conditioned on training data, with the factors prediction reuses.
 
     kernel; X (N, d) training inputs; chol (N, N) lower factor of gram(X);
-    chol_inv (N, N) its inverse, computed once by a triangular solve in the training
+    chol_inv (N, N) its inverse (`triangular_inverse`), computed once in the training
     precision, so that the variance of one point is a matrix-vector product (a
     vmapped triangular solve per particle is ~40x slower on XLA's CPU);
     alpha (N, D) = gram(X)^-1 (Y - offset); offset (D,) the prior mean.
@@ -284,5 +286,5 @@ def condition(kernel: Kernel, X: jax.Array, Y: jax.Array, offset: jax.Array | No
         raise ValueError(f"offset must have shape ({Y.shape[1]},), got {offset.shape}")
     L = cholesky(kernel.gram(X, jitter))
     alpha = jsl.cho_solve((L, True), Y - offset)
-    L_inv = jsl.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+    L_inv = triangular_inverse(L)
     return GPPosterior(kernel, X, L, L_inv, alpha, offset)

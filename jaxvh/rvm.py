@@ -28,7 +28,6 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 import threadpoolctl
 
@@ -120,7 +119,7 @@ def _factor(pb, slots, alpha, beta):
     rows = pb.Gp[slots]
     H = (jnp.diag(jnp.where(slots < B, jnp.append(alpha, 1.0)[slots], 1.0))
          + beta * rows[:, slots])
-    return jax.lax.linalg.cholesky(H, symmetrize_input=False), rows
+    return gp.cholesky(H), rows
 
 
 def _statistics(pb, slots, alpha, beta):
@@ -143,8 +142,8 @@ def _statistics(pb, slots, alpha, beta):
 def _covariance(pb, st):
     """Posterior covariance of a weight column on the slots, zero on free ones; (C, C)."""
     u = (st.slots < pb.Gp.shape[0] - 1).astype(st.mu.dtype)
-    L, _ = _factor(pb, st.slots, st.alpha, st.beta)
-    return jsl.cho_solve((L, True), jnp.eye(L.shape[0], dtype=L.dtype)) * u[:, None] * u[None, :]
+    L_inv = gp.triangular_inverse(_factor(pb, st.slots, st.alpha, st.beta)[0])
+    return (L_inv.T @ L_inv) * u[:, None] * u[None, :]
 
 
 def _noise_update(pb, st):
