@@ -10,15 +10,17 @@ optimum alpha_i = s_i^2 / (mean_m q_im^2 - s_i)).
 
 Fitted by Tipping & Faul's fast marginal-likelihood method (AISTATS 2003): each
 iteration adds, re-estimates or deletes the one basis function that raises the
-marginal likelihood most and recomputes the posterior statistics from a Cholesky
-factor of the active set (H^-1 is never formed: Tipping & Faul's rank-one updates
-of it drift within a few steps on these ill-conditioned H); every `noise_every`
-iterations beta is re-estimated. Pruning is a mask over the B basis functions and the posterior
-lives in a fixed number of slots (`capacity`), so every shape is static and the
-whole fit is one `lax.while_loop`. It stops when the best of all candidate actions
-(add, re-estimate or delete any basis function) would raise the log marginal
-likelihood by less than `tol` nats and the last noise update moved log beta by less
-than `beta_tol`: the fit is then at a local optimum to within `tol`.
+marginal likelihood most. The posterior is carried as a square root R of its
+covariance (R^T R = Sigma), updated in O(C^2) per action together with S and Q in
+O(C B), as square-root filters do (Tipping & Faul's rank-one updates of Sigma itself
+drift within a few steps on these ill-conditioned H); every `noise_every` iterations
+beta is re-estimated and R, S, Q are computed afresh from a Cholesky factor. Pruning
+is a mask over the B basis functions and the posterior lives in a fixed number of
+slots (`capacity`), so every shape is static and the whole fit is one
+`lax.while_loop`. It stops when the best of all candidate actions (add, re-estimate or
+delete any basis function) would raise the log marginal likelihood by less than `tol`
+nats and the last noise update moved log beta by less than `beta_tol`: the fit is then
+at a local optimum to within `tol`.
 """
 
 from __future__ import annotations
@@ -94,7 +96,7 @@ class _State(NamedTuple):
     alpha: jax.Array      # (B,), meaningful where active
     slots: jax.Array      # (C,) int: basis index held by each slot, B when free
     beta: jax.Array       # ()
-    mu: jax.Array         # (C, M) posterior mean, zero on free slots
+    R: jax.Array          # (C, C) square root of the posterior covariance: R^T R = Sigma
     S: jax.Array          # (B,) Tipping & Faul's S_i
     Q: jax.Array          # (B, M) Q_im
     it: jax.Array         # () iterations
@@ -112,61 +114,62 @@ class _Problem(NamedTuple):
     N: jax.Array
 
 
-def _factor(pb, slots, alpha, beta):
-    """Lower Cholesky factor of H = A + beta Phi_a^T Phi_a on the slots (identity on
-    free ones), and the rows Phi_a^T Phi it was built from; -> (C, C), (C, B + 1)."""
+def _refresh(pb, st):
+    """A fresh square root R = L^-1 of Sigma = H^-1, H = A + beta Phi_a^T Phi_a on the
+    slots (L its Cholesky factor; rows and columns of free slots zero), and S, Q from it:
+    S = beta phi^T phi - beta^2 |R Phi_a^T phi|^2. L^-1 (never H^-1) is formed blockwise
+    (`gp.triangular_inverse`) and applied as matrix products: with one BLAS thread a
+    triangular solve against the (C, B) right-hand side took 0.35 ms."""
     B = pb.Gp.shape[0] - 1
-    rows = pb.Gp[slots]
-    H = (jnp.diag(jnp.where(slots < B, jnp.append(alpha, 1.0)[slots], 1.0))
-         + beta * rows[:, slots])
-    return gp.cholesky(H), rows
+    free = st.slots == B
+    H = (jnp.diag(jnp.where(free, 1.0, jnp.append(st.alpha, 1.0)[st.slots]))
+         + st.beta * pb.Gp[st.slots][:, st.slots])
+    R = jnp.where(free[:, None] | free[None, :], 0.0, gp.triangular_inverse(gp.cholesky(H)))
+    V, b = R @ pb.Gp[st.slots][:, :B], R @ pb.PTp[st.slots]
+    S = st.beta * jnp.diagonal(pb.Gp)[:B] - st.beta**2 * jnp.sum(V * V, axis=0)
+    Q = st.beta * pb.PTp[:B] - st.beta**2 * (V.T @ b)
+    return st._replace(R=R, S=S, Q=Q)
 
 
-def _statistics(pb, slots, alpha, beta):
-    """Posterior mean on the slots (C, M) and S (B,), Q (B, M) of every basis function,
-    from a Cholesky factor L of H: S = beta phi^T phi - beta^2 |L^-1 Phi_a^T phi|^2.
-    L^-1 (never H^-1) is formed blockwise (`gp.triangular_inverse`) and applied as
-    matrix products: with one BLAS thread a triangular solve against the (C, B)
-    right-hand side took 0.35 ms of the 0.65 ms an iteration cost."""
-    B = pb.Gp.shape[0] - 1
-    L, rows = _factor(pb, slots, alpha, beta)
-    L_inv = gp.triangular_inverse(L)
-    W = L_inv @ rows[:, :B]                                          # (C, B)
-    b = L_inv @ pb.PTp[slots]                                        # (C, M)
-    mu = beta * (L_inv.T @ b)
-    S = beta * jnp.diagonal(pb.Gp)[:B] - beta**2 * jnp.sum(W * W, axis=0)
-    Q = beta * pb.PTp[:B] - beta**2 * W.T @ b
-    return mu, S, Q
+def _mean(pb, st):
+    """Posterior mean of the weights on the slots, beta Sigma Phi_a^T T; (C, M)."""
+    return st.beta * (st.R.T @ (st.R @ pb.PTp[st.slots]))
 
 
-def _covariance(pb, st):
+def _covariance(st):
     """Posterior covariance of a weight column on the slots, zero on free ones; (C, C)."""
-    u = (st.slots < pb.Gp.shape[0] - 1).astype(st.mu.dtype)
-    L_inv = gp.triangular_inverse(_factor(pb, st.slots, st.alpha, st.beta)[0])
-    return (L_inv.T @ L_inv) * u[:, None] * u[None, :]
+    return st.R.T @ st.R
 
 
 def _noise_update(pb, st):
-    """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then new statistics.
+    """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then a fresh root.
 
     gamma_i = 1 - alpha_i Sigma_ii = S_i / alpha_i on the active set (Sigma_ii =
     1 / (alpha_i + s_i)), so the current S gives it without another factorisation."""
-    M = st.Q.shape[1]
-    resid = (pb.TT - 2 * jnp.sum(st.mu * pb.PTp[st.slots])
-             + jnp.sum(st.mu * (pb.Gp[st.slots][:, st.slots] @ st.mu)))
+    mu, M = _mean(pb, st), st.Q.shape[1]
+    resid = (pb.TT - 2 * jnp.sum(mu * pb.PTp[st.slots])
+             + jnp.sum(mu * (pb.Gp[st.slots][:, st.slots] @ mu)))
     gamma = jnp.where(st.active, st.S / jnp.where(st.active, st.alpha, 1.0), 0.0)
     beta = M * jnp.maximum(pb.N - jnp.sum(gamma), 1.0) / jnp.maximum(resid, 1e-12 * pb.TT)
-    mu, S, Q = _statistics(pb, st.slots, st.alpha, beta)
-    return st._replace(beta=beta, mu=mu, S=S, Q=Q, it=st.it + 1,
-                       dlogbeta=jnp.abs(jnp.log(beta / st.beta)))
+    return _refresh(pb, st._replace(beta=beta, it=st.it + 1,
+                                    dlogbeta=jnp.abs(jnp.log(beta / st.beta))))
 
 
 def _basis_update(pb, st, alpha_max):
     """Add, re-estimate or delete the basis function with the largest log-ML gain.
 
-    The statistics are then recomputed from a Cholesky factor rather than by Tipping
-    & Faul's rank-one updates: with smooth bases H is ill-conditioned and the rank-one
-    updates drift within a few steps."""
+    The square root R of Sigma is updated in O(C^2) and S, Q in O(C B), the way square-
+    root filters do, instead of Tipping & Faul's rank-one updates of Sigma itself (those
+    drift within a few steps on these ill-conditioned H). With y = Sigma e_k:
+    re-estimating alpha_k by delta: Sigma' = Sigma - c y y^T, c = delta / (1 + delta
+      Sigma_kk), so R' = (I - a r r^T) R, r = R e_k, (I - a r r^T)^2 = I - c r r^T;
+    deleting slot k: Sigma' = Sigma - y y^T / Sigma_kk: a Householder reflection turns r
+      into a multiple of e_k, then row k of R is dropped;
+    adding basis j in free slot k: Sigma' = Sigma + y y^T with y = sqrt(sigma) (e_k -
+      beta Sigma Phi_a^T phi_j), sigma = 1 / (alpha_j + S_j): row k of R' is y^T (free
+      rows of R are zero).
+    Then S_i -/+= beta^2 (y^T Phi_a^T phi_i)^2 times c, 1 / Sigma_kk or 1, likewise Q.
+    Every `noise_every` iterations R, S and Q are computed afresh."""
     B, M = st.S.shape[0], st.Q.shape[1]
     act, alpha, S, Q = st.active, st.alpha, st.S, st.Q
     denom = jnp.where(act, alpha - S, 1.0)
@@ -191,61 +194,98 @@ def _basis_update(pb, st, alpha_max):
     # a basis function (nearly) in the span of the active ones has S ~ 0: no candidate
     gain = jnp.where(jnp.isfinite(gain) & (S > 1e-10 * jnp.max(S)), gain, -jnp.inf)
     j = jnp.argmax(gain)
-    delete = act[j] & ~relevant[j]
-    slots = jnp.where(act[j], jnp.where(delete, st.slots.at[jnp.argmax(st.slots == j)].set(B),
-                                        st.slots),
-                      st.slots.at[jnp.argmax(st.slots == B)].set(j))
+    add, delete = ~act[j], act[j] & ~relevant[j]
+    k = jnp.argmax(st.slots == jnp.where(add, B, j))
+    with_j = st.slots.at[k].set(j)           # the slots with j in k, before a deletion
+    r = st.R[:, k]
+    sigma_kk = jnp.sum(r * r)
+    # y and the factor kappa of Sigma' - Sigma = kappa y y^T, per action
+    e_k = (jnp.arange(with_j.shape[0]) == k).astype(r.dtype)
+    y_add = (e_k - st.beta * (st.R @ pb.Gp[j][st.slots]) @ st.R) * jax.lax.rsqrt(
+        jnp.where(add, new_alpha[j] + S[j], 1.0))
+    d_alpha = jnp.where(add | delete, 0.0, new_alpha[j] - alpha[j])
+    y = jnp.where(add, y_add, r @ st.R)
+    kappa = jnp.where(add, 1.0, jnp.where(delete, -1.0 / sigma_kk,
+                                          -d_alpha / (1.0 + d_alpha * sigma_kk)))
+    # y^T Phi_a^T Phi (B,) and y^T Phi_a^T T (M,), j in slot k: Phi^T Phi times y
+    # scattered to the basis functions (a contiguous product; no (C, B) gather)
+    y_basis = jnp.zeros(B + 1, y.dtype).at[with_j].add(y)
+    u, f = (pb.Gp @ y_basis)[:B], y_basis @ pb.PTp
+    S = S - st.beta**2 * kappa * u * u
+    Q = Q - st.beta**2 * kappa * jnp.outer(u, f)
+    # R: re-estimation (I - a r r^T) R; deletion Householder, then row k dropped; addition
+    a_reest = (1.0 - jax.lax.rsqrt(1.0 + d_alpha * sigma_kk)) / sigma_kk
+    w = r + e_k * jnp.where(r[k] < 0, -1.0, 1.0) * jnp.sqrt(sigma_kk)
+    z = jnp.where(delete, w, r)
+    c = jnp.where(add, 0.0, jnp.where(delete, 2.0 / jnp.sum(w * w), a_reest))
+    R = st.R - c * jnp.outer(z, z @ st.R)
+    R = R.at[k].set(jnp.where(add, y, jnp.where(delete, 0.0, R[k])))
     alpha = alpha.at[j].set(jnp.where(delete, alpha[j], new_alpha[j]))
-    mu, S, Q = _statistics(pb, slots, alpha, st.beta)
-    return st._replace(active=act.at[j].set(~delete), alpha=alpha, slots=slots, mu=mu, S=S, Q=Q,
+    return st._replace(active=act.at[j].set(~delete), alpha=alpha,
+                       slots=with_j.at[k].set(jnp.where(delete, B, j)), R=R,
+                       S=S, Q=Q,
                        it=st.it + 1, gain=gain[j])
+
+
+def _problem(X, T, lengthscale):
+    """The Gram products of the RBF + bias design matrix on the training inputs."""
+    Phi = design_matrix(X, X, lengthscale)
+    return _Problem(jnp.pad(Phi.T @ Phi, ((0, 1), (0, 1))), jnp.pad(Phi.T @ T, ((0, 1), (0, 0))),
+                    jnp.sum(T * T), jnp.asarray(T.shape[0], T.dtype))
+
+
+def _start(pb, capacity):
+    """One active basis function, the one best aligned with the targets (Tipping & Faul),
+    and noise std 0.1 of the (unit) output std."""
+    B, M = pb.Gp.shape[0] - 1, pb.PTp.shape[1]
+    norms, PT = jnp.diagonal(pb.Gp)[:B], pb.PTp[:B]
+    j0 = jnp.argmax(jnp.sum(PT**2, axis=1) / norms)
+    beta = 1.0 / (0.1**2 * pb.TT / (pb.N * M))
+    proj = jnp.sum(PT[j0] ** 2) / norms[j0]
+    alpha = jnp.ones(B, norms.dtype).at[j0].set(
+        M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
+    inf = jnp.asarray(jnp.inf, norms.dtype)
+    return _refresh(pb, _State(jnp.zeros(B, bool).at[j0].set(True), alpha,
+                               jnp.full(capacity, B).at[0].set(j0), beta,
+                               jnp.zeros((capacity, capacity), norms.dtype), jnp.zeros_like(norms),
+                               jnp.zeros_like(PT), jnp.asarray(0), inf, inf))
 
 
 @eqx.filter_jit
 def _solve(X, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
-    N, M = T.shape
-    Phi = design_matrix(X, X, lengthscale)
-    B = Phi.shape[1]
-    G = Phi.T @ Phi
-    PT = Phi.T @ T
-    pb = _Problem(jnp.pad(G, ((0, 1), (0, 1))), jnp.pad(PT, ((0, 1), (0, 0))), jnp.sum(T * T),
-                  jnp.asarray(N, T.dtype))
-    # start from the basis function best aligned with the targets (Tipping & Faul)
-    norms = jnp.diagonal(G)
-    j0 = jnp.argmax(jnp.sum(PT**2, axis=1) / norms)
-    beta = 1.0 / (0.1**2 * pb.TT / (N * M))     # noise std 0.1 of the (unit) output std
-    proj = jnp.sum(PT[j0] ** 2) / norms[j0]
-    alpha = jnp.ones(B, G.dtype).at[j0].set(
-        M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
-    active = jnp.zeros(B, bool).at[j0].set(True)
-    slots = jnp.full(capacity, B).at[0].set(j0)
-    mu, S, Q = _statistics(pb, slots, alpha, beta)
-    inf = jnp.asarray(jnp.inf, G.dtype)
-    state = _State(active, alpha, slots, beta, mu, S, Q, jnp.asarray(0), inf, inf)
+    pb = _problem(X, T, lengthscale)
+    state = _start(pb, capacity)
 
     def cond(st):
         return (st.it < max_iter) & ~((st.gain < tol) & (st.dlogbeta < beta_tol))
 
     def body(st):
-        return jax.lax.cond(st.it % noise_every == noise_every - 1,
-                            lambda s: _noise_update(pb, s),
-                            lambda s: _basis_update(pb, s, alpha_max), st)
+        # noise_every - 1 basis updates (fewer once the gain falls under tol), then beta
+        start = st.it
+        st = jax.lax.while_loop(
+            lambda s: (s.it == start) | ((s.it - start < noise_every - 1) & (s.gain >= tol)
+                                         & (s.it < max_iter)),
+            lambda s: _basis_update(pb, s, alpha_max), st)
+        return _noise_update(pb, st)
 
     state = jax.lax.while_loop(cond, body, state)
     converged = ~cond(state._replace(it=jnp.asarray(0)))
-    return state, _covariance(pb, state), converged
+    state = _refresh(pb, state)     # the final posterior from a fresh root
+    return state, _mean(pb, state), _covariance(state), converged
 
 
 def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter: int = 2000,
-        noise_every: int = 5, tol: float = 1e-3, beta_tol: float = 1e-4,
+        noise_every: int = 20, tol: float = 1e-3, beta_tol: float = 1e-4,
         alpha_max: float = 1e12) -> tuple[RVM, FitInfo]:
     """Fit a multivariate RVM, X (N, D) -> Y (N, M) or (N,), in float64.
 
     `lengthscale` of the RBF basis (input units); default: the median pairwise distance of X over
     sqrt(2). At most `capacity` basis functions are active at once (the posterior
-    lives in that many slots; FitInfo.full says when the cap was hit). Returns the
-    model (compacted to its relevance vectors, in the caller's default float dtype)
-    and a FitInfo.
+    lives in that many slots; FitInfo.full says when the cap was hit). Every
+    `noise_every` iterations the noise is re-estimated (sooner once no basis action
+    gains `tol`); the fit stops after `max_iter` iterations at the latest (plus the
+    noise update of the last round). Returns the model (compacted to its relevance
+    vectors, in the caller's default float dtype) and a FitInfo.
     """
     X = np.asarray(X, dtype=np.float64)
     Y = np.asarray(Y, dtype=np.float64)
@@ -271,13 +311,13 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     out_dtype = jnp.zeros(()).dtype
     with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
         T = jnp.asarray((Y - y_mean) / y_scale)
-        st, Sigma, converged = _solve(jnp.asarray(X), T, jnp.asarray(lengthscale), capacity,
+        st, mu, Sigma, converged = _solve(jnp.asarray(X), T, jnp.asarray(lengthscale), capacity,
                                       max_iter, noise_every, tol, beta_tol, alpha_max)
         slots = np.asarray(st.slots)
         order = np.argsort(slots)
         order = order[slots[order] < B]                 # occupied slots by basis index
         basis = slots[order]
-        mu, cov = np.asarray(st.mu)[order], np.asarray(Sigma)[np.ix_(order, order)]
+        mu, cov = np.asarray(mu)[order], np.asarray(Sigma)[np.ix_(order, order)]
         alpha = np.asarray(st.alpha)[basis]
         has_bias = bool(basis.size and basis[-1] == B - 1)
         if not has_bias:                                # keep a (zero) bias row

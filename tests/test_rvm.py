@@ -40,33 +40,72 @@ def test_rvm_recovers_known_sparse_weights():
     assert np.sqrt(np.mean((np.asarray(mean) - Phi @ W) ** 2)) < 0.02
 
 
+def _dense_posterior(Phi, T, active, alpha, beta):
+    """Sigma, mu on the active basis functions and S_i = phi_i^T C^-1 phi_i, Q = Phi^T
+    C^-1 T of all, by dense numpy algebra on the N x N C = beta^-1 I + Phi_a A^-1 Phi_a^T
+    (Tipping & Faul's definitions; better conditioned than H)."""
+    Pa = Phi[:, active]
+    H = np.diag(alpha[active]) + beta * Pa.T @ Pa
+    Sigma = np.linalg.solve(H, np.eye(len(H)))
+    C = np.eye(len(Phi)) / beta + Pa @ np.diag(1.0 / alpha[active]) @ Pa.T
+    C_inv_Phi = np.linalg.solve(C, Phi)
+    return Sigma, beta * Sigma @ Pa.T @ T, np.sum(Phi * C_inv_Phi, 0), C_inv_Phi.T @ T
+
+
 def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64):
     rng = np.random.default_rng(2)
-    X = rng.normal(size=(30, 2))
-    T = rng.normal(size=(30, 3))
+    X, T = rng.normal(size=(30, 2)), rng.normal(size=(30, 3))
     Phi = np.asarray(rvm.design_matrix(jnp.asarray(X), jnp.asarray(X), 1.3))
+    pb = rvm._problem(jnp.asarray(X), jnp.asarray(T), 1.3)
     B = Phi.shape[1]
     alpha, beta = rng.uniform(0.5, 2.0, size=B), 4.0
-    G, PT = Phi.T @ Phi, Phi.T @ T
-    pb = rvm._Problem(jnp.asarray(np.pad(G, ((0, 1), (0, 1)))),
-                      jnp.asarray(np.pad(PT, ((0, 1), (0, 0)))), jnp.asarray(np.sum(T**2)),
-                      jnp.asarray(30.0))
-    slots = jnp.arange(B)
-    mu, S, Q = rvm._statistics(pb, slots, jnp.asarray(alpha), beta)
-    st = rvm._State(jnp.ones(B, bool), jnp.asarray(alpha), slots, jnp.asarray(beta), mu, S, Q,
-                    0, 0.0, 0.0)
-    Sigma = rvm._covariance(pb, st)
-    H = np.diag(alpha) + beta * G
-    np.testing.assert_allclose(Sigma, np.linalg.solve(H, np.eye(B)), rtol=1e-8, atol=1e-12)
-    np.testing.assert_allclose(mu, beta * np.linalg.solve(H, PT), rtol=1e-8, atol=1e-10)
-    C = beta * np.eye(30) - beta**2 * Phi @ np.linalg.solve(H, Phi.T)   # Woodbury of C^-1
-    np.testing.assert_allclose(S, np.einsum("ni,nm,mi->i", Phi, C, Phi), rtol=1e-7)
-    np.testing.assert_allclose(Q, Phi.T @ C @ T, rtol=1e-7, atol=1e-9)
+    st = rvm._refresh(pb, rvm._State(jnp.ones(B, bool), jnp.asarray(alpha), jnp.arange(B),
+                                     jnp.asarray(beta), jnp.zeros((B, B)), jnp.zeros(B),
+                                     jnp.zeros((B, 3)), 0, 0.0, 0.0))
+    Sigma, mu, S, Q = _dense_posterior(Phi, T, np.ones(B, bool), alpha, beta)
+    np.testing.assert_allclose(rvm._covariance(st), Sigma, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(rvm._mean(pb, st), mu, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(st.S, S, rtol=1e-7)
+    np.testing.assert_allclose(st.Q, Q, rtol=1e-7, atol=1e-9)
     # noise re-estimate: gamma_i = 1 - alpha_i Sigma_ii, taken from S in the update
-    gamma = 1.0 - alpha * np.diag(np.linalg.solve(H, np.eye(B)))
-    resid = np.sum((T - Phi @ np.linalg.solve(H, beta * PT)) ** 2)
+    gamma = 1.0 - alpha * np.diag(Sigma)
+    resid = np.sum((T - Phi @ mu) ** 2)
     new = rvm._noise_update(pb, st)
     np.testing.assert_allclose(new.beta, 3 * (30 - gamma.sum()) / resid, rtol=1e-8)
+
+
+def test_rvm_square_root_updates_match_dense_posterior_after_each_action(x64):
+    """Additions, re-estimations and deletions update R, S, Q without refactoring: after
+    every action of 60 iterations (a noise update every 10th, as in fit) they equal the
+    dense posterior of the new active set."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-10, 10, size=(40, 1))
+    T = np.stack([np.sinc(X[:, 0] / np.pi), np.cos(X[:, 0] / 3)], 1) + 0.1 * rng.normal(size=(40, 2))
+    T = (T - T.mean(0)) / T.std(0)
+    Phi = np.asarray(rvm.design_matrix(jnp.asarray(X), jnp.asarray(X), 2.0))
+    pb = rvm._problem(jnp.asarray(X), jnp.asarray(T), 2.0)
+    st = rvm._start(pb, capacity=24)
+    update = jax.jit(lambda s: rvm._basis_update(pb, s, 1e12))
+    noise = jax.jit(lambda s: rvm._noise_update(pb, s))
+    kinds = set()
+    for it in range(60):
+        if it % 10 == 9:
+            st = noise(st)
+            continue
+        new = update(st)
+        n_old, n_new = int(st.active.sum()), int(new.active.sum())
+        kinds.add("add" if n_new > n_old else "delete" if n_new < n_old else "re-estimate")
+        st = new
+        active, alpha = np.asarray(st.active), np.asarray(st.alpha)
+        Sigma, _, S, Q = _dense_posterior(Phi, T, active, alpha, float(st.beta))
+        slots = np.asarray(st.slots)
+        on = slots < len(active)
+        order = np.argsort(slots[on])
+        Sigma_slots = np.asarray(rvm._covariance(st))[np.ix_(on, on)][np.ix_(order, order)]
+        np.testing.assert_allclose(Sigma_slots, Sigma, rtol=1e-6, atol=1e-9 * np.abs(Sigma).max())
+        np.testing.assert_allclose(st.S, S, rtol=1e-5)
+        np.testing.assert_allclose(st.Q, Q, rtol=1e-5, atol=1e-9 * np.abs(Q).max())
+    assert kinds == {"add", "delete", "re-estimate"}
 
 
 def test_rvm_fit_matches_closed_form_on_its_relevance_vectors(x64):
