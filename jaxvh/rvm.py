@@ -100,7 +100,9 @@ class _State(NamedTuple):
     S: jax.Array          # (B,) Tipping & Faul's S_i
     Q: jax.Array          # (B, M) Q_im
     it: jax.Array         # () iterations
-    gain: jax.Array       # () log-ML gain of the last basis action
+    best: jax.Array       # () int: the basis function of the best candidate action
+    best_alpha: jax.Array  # () its new alpha (inf: delete it)
+    gain: jax.Array       # () log-ML gain of that action (nats)
     dlogbeta: jax.Array   # () |change of log beta| at the last noise update
 
 
@@ -141,7 +143,7 @@ def _covariance(st):
     return st.R.T @ st.R
 
 
-def _noise_update(pb, st):
+def _noise_update(pb, st, alpha_max):
     """beta^-1 = sum_m |t_m - Phi mu_m|^2 / (M (N - sum gamma)); then a fresh root.
 
     gamma_i = 1 - alpha_i Sigma_ii = S_i / alpha_i on the active set (Sigma_ii =
@@ -151,25 +153,14 @@ def _noise_update(pb, st):
              + jnp.sum(mu * (pb.Gp[st.slots][:, st.slots] @ mu)))
     gamma = jnp.where(st.active, st.S / jnp.where(st.active, st.alpha, 1.0), 0.0)
     beta = M * jnp.maximum(pb.N - jnp.sum(gamma), 1.0) / jnp.maximum(resid, 1e-12 * pb.TT)
-    return _refresh(pb, st._replace(beta=beta, it=st.it + 1,
-                                    dlogbeta=jnp.abs(jnp.log(beta / st.beta))))
+    return _choose(_refresh(pb, st._replace(beta=beta, it=st.it + 1,
+                                            dlogbeta=jnp.abs(jnp.log(beta / st.beta)))),
+                   alpha_max)
 
 
-def _basis_update(pb, st, alpha_max):
-    """Add, re-estimate or delete the basis function with the largest log-ML gain.
-
-    The square root R of Sigma is updated in O(C^2) and S, Q in O(C B), the way square-
-    root filters do, instead of Tipping & Faul's rank-one updates of Sigma itself (those
-    drift within a few steps on these ill-conditioned H). With y = Sigma e_k:
-    re-estimating alpha_k by delta: Sigma' = Sigma - c y y^T, c = delta / (1 + delta
-      Sigma_kk), so R' = (I - a r r^T) R, r = R e_k, (I - a r r^T)^2 = I - c r r^T;
-    deleting slot k: Sigma' = Sigma - y y^T / Sigma_kk: a Householder reflection turns r
-      into a multiple of e_k, then row k of R is dropped;
-    adding basis j in free slot k: Sigma' = Sigma + y y^T with y = sqrt(sigma) (e_k -
-      beta Sigma Phi_a^T phi_j), sigma = 1 / (alpha_j + S_j): row k of R' is y^T (free
-      rows of R are zero).
-    Then S_i -/+= beta^2 (y^T Phi_a^T phi_i)^2 times c, 1 / Sigma_kk or 1, likewise Q.
-    Every `noise_every` iterations R, S and Q are computed afresh."""
+def _choose(st, alpha_max):
+    """The add, re-estimate or delete action with the largest log-ML gain, from S and Q
+    (Tipping & Faul eqs. 27-32, summed over outputs; halved: L has 1/2 in front)."""
     B, M = st.S.shape[0], st.Q.shape[1]
     act, alpha, S, Q = st.active, st.alpha, st.S, st.Q
     denom = jnp.where(act, alpha - S, 1.0)
@@ -180,7 +171,6 @@ def _basis_update(pb, st, alpha_max):
     relevant = theta > 0
     new_alpha = jnp.where(relevant, s**2 / jnp.where(relevant, theta, 1.0), jnp.inf)
     Q2 = jnp.sum(Q**2, axis=1)
-    # gains (Tipping & Faul eqs. 27-32, summed over outputs; halved: L has 1/2 in front)
     delta = 1.0 / jnp.where(relevant, new_alpha, 1.0) - 1.0 / jnp.where(act, alpha, 1.0)
     g_reest = 0.5 * (delta * Q2 / (delta * S + 1.0) - M * jnp.log1p(S * delta))
     ratio = Q2 / (M * S)
@@ -194,7 +184,28 @@ def _basis_update(pb, st, alpha_max):
     # a basis function (nearly) in the span of the active ones has S ~ 0: no candidate
     gain = jnp.where(jnp.isfinite(gain) & (S > 1e-10 * jnp.max(S)), gain, -jnp.inf)
     j = jnp.argmax(gain)
-    add, delete = ~act[j], act[j] & ~relevant[j]
+    return st._replace(best=j, best_alpha=new_alpha[j], gain=gain[j])
+
+
+def _basis_update(pb, st, alpha_max):
+    """Take the chosen action (add, re-estimate or delete `st.best`), then choose the next.
+
+    The square root R of Sigma is updated in O(C^2) and S, Q in O(C B), the way square-
+    root filters do, instead of Tipping & Faul's rank-one updates of Sigma itself (those
+    drift within a few steps on these ill-conditioned H). With y = Sigma e_k:
+    re-estimating alpha_k by delta: Sigma' = Sigma - c y y^T, c = delta / (1 + delta
+      Sigma_kk), so R' = (I - a r r^T) R, r = R e_k, (I - a r r^T)^2 = I - c r r^T;
+    deleting slot k: Sigma' = Sigma - y y^T / Sigma_kk: a Householder reflection turns r
+      into a multiple of e_k, then row k of R is dropped;
+    adding basis j in free slot k: Sigma' = Sigma + y y^T with y = sqrt(sigma) (e_k -
+      beta Sigma Phi_a^T phi_j), sigma = 1 / (alpha_j + S_j): row k of R' is y^T (free
+      rows of R are zero).
+    Then S_i -/+= beta^2 (y^T Phi_a^T phi_i)^2 times c, 1 / Sigma_kk or 1, likewise Q.
+    Every `noise_every` iterations R, S and Q are computed afresh."""
+    B = st.S.shape[0]
+    act, alpha, S, Q = st.active, st.alpha, st.S, st.Q
+    j, new_alpha_j = st.best, st.best_alpha
+    add, delete = ~act[j], act[j] & ~jnp.isfinite(new_alpha_j)
     k = jnp.argmax(st.slots == jnp.where(add, B, j))
     with_j = st.slots.at[k].set(j)           # the slots with j in k, before a deletion
     r = st.R[:, k]
@@ -202,8 +213,8 @@ def _basis_update(pb, st, alpha_max):
     # y and the factor kappa of Sigma' - Sigma = kappa y y^T, per action
     e_k = (jnp.arange(with_j.shape[0]) == k).astype(r.dtype)
     y_add = (e_k - st.beta * (st.R @ pb.Gp[j][st.slots]) @ st.R) * jax.lax.rsqrt(
-        jnp.where(add, new_alpha[j] + S[j], 1.0))
-    d_alpha = jnp.where(add | delete, 0.0, new_alpha[j] - alpha[j])
+        jnp.where(add, new_alpha_j + S[j], 1.0))
+    d_alpha = jnp.where(add | delete, 0.0, new_alpha_j - alpha[j])
     y = jnp.where(add, y_add, r @ st.R)
     kappa = jnp.where(add, 1.0, jnp.where(delete, -1.0 / sigma_kk,
                                           -d_alpha / (1.0 + d_alpha * sigma_kk)))
@@ -220,11 +231,10 @@ def _basis_update(pb, st, alpha_max):
     c = jnp.where(add, 0.0, jnp.where(delete, 2.0 / jnp.sum(w * w), a_reest))
     R = st.R - c * jnp.outer(z, z @ st.R)
     R = R.at[k].set(jnp.where(add, y, jnp.where(delete, 0.0, R[k])))
-    alpha = alpha.at[j].set(jnp.where(delete, alpha[j], new_alpha[j]))
-    return st._replace(active=act.at[j].set(~delete), alpha=alpha,
-                       slots=with_j.at[k].set(jnp.where(delete, B, j)), R=R,
-                       S=S, Q=Q,
-                       it=st.it + 1, gain=gain[j])
+    alpha = alpha.at[j].set(jnp.where(delete, alpha[j], new_alpha_j))
+    return _choose(st._replace(active=act.at[j].set(~delete), alpha=alpha,
+                               slots=with_j.at[k].set(jnp.where(delete, B, j)), R=R, S=S, Q=Q,
+                               it=st.it + 1), alpha_max)
 
 
 def _problem(X, T, lengthscale):
@@ -234,7 +244,7 @@ def _problem(X, T, lengthscale):
                     jnp.sum(T * T), jnp.asarray(T.shape[0], T.dtype))
 
 
-def _start(pb, capacity):
+def _start(pb, capacity, alpha_max):
     """One active basis function, the one best aligned with the targets (Tipping & Faul),
     and noise std 0.1 of the (unit) output std."""
     B, M = pb.Gp.shape[0] - 1, pb.PTp.shape[1]
@@ -245,28 +255,27 @@ def _start(pb, capacity):
     alpha = jnp.ones(B, norms.dtype).at[j0].set(
         M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
     inf = jnp.asarray(jnp.inf, norms.dtype)
-    return _refresh(pb, _State(jnp.zeros(B, bool).at[j0].set(True), alpha,
-                               jnp.full(capacity, B).at[0].set(j0), beta,
-                               jnp.zeros((capacity, capacity), norms.dtype), jnp.zeros_like(norms),
-                               jnp.zeros_like(PT), jnp.asarray(0), inf, inf))
+    st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, jnp.full(capacity, B).at[0].set(j0),
+                beta, jnp.zeros((capacity, capacity), norms.dtype), jnp.zeros_like(norms),
+                jnp.zeros_like(PT), jnp.asarray(0), j0, inf, inf, inf)
+    return _choose(_refresh(pb, st), alpha_max)
 
 
 @eqx.filter_jit
 def _solve(X, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
     pb = _problem(X, T, lengthscale)
-    state = _start(pb, capacity)
+    state = _start(pb, capacity, alpha_max)
 
     def cond(st):
         return (st.it < max_iter) & ~((st.gain < tol) & (st.dlogbeta < beta_tol))
 
     def body(st):
-        # noise_every - 1 basis updates (fewer once the gain falls under tol), then beta
+        # up to noise_every - 1 basis actions, while the best one gains tol; then beta
         start = st.it
         st = jax.lax.while_loop(
-            lambda s: (s.it == start) | ((s.it - start < noise_every - 1) & (s.gain >= tol)
-                                         & (s.it < max_iter)),
+            lambda s: (s.it - start < noise_every - 1) & (s.gain >= tol) & (s.it < max_iter),
             lambda s: _basis_update(pb, s, alpha_max), st)
-        return _noise_update(pb, st)
+        return _noise_update(pb, st, alpha_max)
 
     state = jax.lax.while_loop(cond, body, state)
     converged = ~cond(state._replace(it=jnp.asarray(0)))
@@ -275,7 +284,7 @@ def _solve(X, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, al
 
 
 def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter: int = 2000,
-        noise_every: int = 20, tol: float = 1e-3, beta_tol: float = 1e-4,
+        noise_every: int = 30, tol: float = 1e-3, beta_tol: float = 1e-4,
         alpha_max: float = 1e12) -> tuple[RVM, FitInfo]:
     """Fit a multivariate RVM, X (N, D) -> Y (N, M) or (N,), in float64.
 

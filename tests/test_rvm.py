@@ -61,7 +61,7 @@ def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64
     alpha, beta = rng.uniform(0.5, 2.0, size=B), 4.0
     st = rvm._refresh(pb, rvm._State(jnp.ones(B, bool), jnp.asarray(alpha), jnp.arange(B),
                                      jnp.asarray(beta), jnp.zeros((B, B)), jnp.zeros(B),
-                                     jnp.zeros((B, 3)), 0, 0.0, 0.0))
+                                     jnp.zeros((B, 3)), 0, 0, 1.0, 0.0, 0.0))
     Sigma, mu, S, Q = _dense_posterior(Phi, T, np.ones(B, bool), alpha, beta)
     np.testing.assert_allclose(rvm._covariance(st), Sigma, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(rvm._mean(pb, st), mu, rtol=1e-8, atol=1e-10)
@@ -70,7 +70,7 @@ def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64
     # noise re-estimate: gamma_i = 1 - alpha_i Sigma_ii, taken from S in the update
     gamma = 1.0 - alpha * np.diag(Sigma)
     resid = np.sum((T - Phi @ mu) ** 2)
-    new = rvm._noise_update(pb, st)
+    new = rvm._noise_update(pb, st, 1e12)
     np.testing.assert_allclose(new.beta, 3 * (30 - gamma.sum()) / resid, rtol=1e-8)
 
 
@@ -84,9 +84,9 @@ def test_rvm_square_root_updates_match_dense_posterior_after_each_action(x64):
     T = (T - T.mean(0)) / T.std(0)
     Phi = np.asarray(rvm.design_matrix(jnp.asarray(X), jnp.asarray(X), 2.0))
     pb = rvm._problem(jnp.asarray(X), jnp.asarray(T), 2.0)
-    st = rvm._start(pb, capacity=24)
+    st = rvm._start(pb, 24, 1e12)
     update = jax.jit(lambda s: rvm._basis_update(pb, s, 1e12))
-    noise = jax.jit(lambda s: rvm._noise_update(pb, s))
+    noise = jax.jit(lambda s: rvm._noise_update(pb, s, 1e12))
     kinds = set()
     for it in range(60):
         if it % 10 == 9:
