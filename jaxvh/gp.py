@@ -247,8 +247,8 @@ def log_marginal_likelihood(kernel: Kernel, X: jax.Array, Y: jax.Array,
 class GPPosterior(eqx.Module):
     """A GP conditioned on training data, with the factors prediction reuses.
 
-    kernel; X (N, d) training inputs; chol (N, N) lower factor of gram(X);
-    chol_inv (N, N) its inverse (`triangular_inverse`), computed once in the training
+    kernel; X (N, d) training inputs; chol_inv (N, N) the inverse of the lower
+    Cholesky factor of gram(X) (`triangular_inverse`), computed once in the training
     precision, so that the variance of one point is a matrix-vector product (a
     vmapped triangular solve per particle is ~40x slower on XLA's CPU);
     alpha (N, D) = gram(X)^-1 (Y - offset); offset (D,) the prior mean.
@@ -256,7 +256,6 @@ class GPPosterior(eqx.Module):
 
     kernel: Kernel
     X: jax.Array
-    chol: jax.Array
     chol_inv: jax.Array
     alpha: jax.Array
     offset: jax.Array
@@ -286,5 +285,4 @@ def condition(kernel: Kernel, X: jax.Array, Y: jax.Array, offset: jax.Array | No
         raise ValueError(f"offset must have shape ({Y.shape[1]},), got {offset.shape}")
     L = cholesky(kernel.gram(X, jitter))
     alpha = jsl.cho_solve((L, True), Y - offset)
-    L_inv = triangular_inverse(L)
-    return GPPosterior(kernel, X, L, L_inv, alpha, offset)
+    return GPPosterior(kernel, X, triangular_inverse(L), alpha, offset)

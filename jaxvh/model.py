@@ -39,7 +39,7 @@ from jaxvh.descriptor import DescriptorConfig
 from jaxvh.fileformat import check_header
 
 FORMAT = "jaxvh-model"
-VERSION = 1
+VERSION = 2        # 2: GP posteriors no longer store their Cholesky factor
 
 
 class TrainConfig(NamedTuple):
@@ -265,7 +265,7 @@ def load(path) -> Model:
         header = json.loads(arrays.pop("header").tobytes().decode())
     except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
         raise ValueError(f"{path} is not a jaxvh model file (no header)") from None
-    check_header(header, path, FORMAT, VERSION, "model")
+    check_header(header, path, FORMAT, VERSION, "model", oldest=VERSION)
     try:
         model = _decode(header["tree"], arrays)
     except (KeyError, AttributeError, TypeError, ImportError, ValueError) as err:

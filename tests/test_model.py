@@ -49,7 +49,7 @@ def test_model_file_roundtrip(trained, tmp_path):
     np.testing.assert_array_equal(gpdm.mu_V(back.gpdm, x), gpdm.mu_V(m.gpdm, x))
 
 
-def test_foreign_corrupt_and_newer_model_files_are_rejected(trained, tmp_path):
+def test_foreign_corrupt_newer_and_older_model_files_are_rejected(trained, tmp_path):
     _, m, _ = trained
     (tmp_path / "text.npz").write_text("hello")
     with pytest.raises(ValueError, match="not a jaxvh model file"):
@@ -66,6 +66,11 @@ def test_foreign_corrupt_and_newer_model_files_are_rejected(trained, tmp_path):
     np.savez(tmp_path / "newer.npz", **arrays)
     with pytest.raises(ValueError, match="newer"):
         model.load(tmp_path / "newer.npz")
+    header["version"] = model.VERSION - 1
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    np.savez(tmp_path / "older.npz", **arrays)
+    with pytest.raises(ValueError, match="older than this jaxvh reads"):
+        model.load(tmp_path / "older.npz")
     header["version"] = model.VERSION
     header["tree"]["class"] = "os:system"
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
