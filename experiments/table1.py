@@ -108,11 +108,17 @@ def tracker_params(overrides: dict) -> tracker.TrackerParams:
 
 
 def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int):
-    """The motion's model from OUT/models/ or trained now; (Model, summary dict)."""
+    """The motion's model from OUT/models/ or trained now (also when the cached file is
+    one this jaxvh cannot read); (Model, summary dict, digest of the model file)."""
     stem = out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}"
     path, info = stem.with_suffix(".npz"), stem.with_suffix(".json")
     if path.is_file() and info.is_file():
-        return model.load(path), json.loads(info.read_text())
+        try:
+            m = model.load(path)
+        except ValueError as err:
+            print(f"retraining {motion}: {err}")
+        else:
+            return m, json.loads(info.read_text()), _digest(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     seq = synth.generate(clip, clothing, 8, frames, 0, seed)
@@ -120,7 +126,11 @@ def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int,
     summary["render_and_train_s"] = round(time.perf_counter() - start, 2)
     model.save(m, path)
     info.write_text(json.dumps(summary, indent=1))
-    return m, summary
+    return m, summary, _digest(path)
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:8]
 
 
 def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
@@ -212,13 +222,13 @@ def run(args) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     params = tracker_params(args.params)
-    # Tracks are cached under a tag of what they depend on: the detection methods
-    # (M1-M3) use neither the particles nor the hyperparameters.
-    tag_of = {meth: hashlib.sha1(json.dumps(
-        [args.seed, args.frames]
-        + ([args.params, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
-        sort_keys=True).encode()).hexdigest()[:8]
-        for meth in args.methods}
+    # Tracks are cached under a tag of what they depend on: the model file, and for
+    # M4/M5 the particles and the hyperparameters (the detection methods use neither).
+    def tag_of(meth, model_digest):
+        return hashlib.sha1(json.dumps(
+            [args.seed, args.frames, model_digest]
+            + ([args.params, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
+            sort_keys=True).encode()).hexdigest()[:8]
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
                          "first_subject": args.first_subject, "frames": args.frames,
                          "seed": args.seed, "filter_seed": args.filter_seed,
@@ -237,7 +247,8 @@ def run(args) -> dict:
     start_all = time.perf_counter()
     for motion, clip in args.clips.items():
         clothing = "tight" if motion in TIGHT else "loose"
-        m, summary = trained_model(out, motion, clip, clothing, args.frames, args.seed)
+        m, summary, model_digest = trained_model(out, motion, clip, clothing, args.frames,
+                                                 args.seed)
         result["training"][motion] = summary
         base = {}
         for c in args.cameras:
@@ -253,9 +264,11 @@ def run(args) -> dict:
                   for c in args.cameras}
         subjects = range(args.first_subject, args.first_subject + args.subjects)
         for s in tqdm(subjects, desc=f"{motion} subjects"):
-            tags = {(c, meth): f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-{tag_of[meth]}"
+            tags = {(c, meth): f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
+                               f"{tag_of(meth, model_digest)}"
                     for c in args.cameras for meth in args.methods}
-            diag_path = out / "tracks" / f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-{args.diagnose_every}.json"
+            diag_path = out / "tracks" / (f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-"
+                                          f"{args.diagnose_every}-{model_digest}.json")
             cached = all((out / "tracks" / f"{t}.npz").is_file() for t in tags.values())
             seq = None
             if not cached or (args.diagnose_every and not diag_path.is_file()):

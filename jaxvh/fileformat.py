@@ -14,6 +14,6 @@ def check_header(header, path, fmt: str, version: int, kind: str, oldest: int = 
         raise ValueError(f"{path} has {kind} format version {header['version']}, newer "
                          f"than this jaxvh reads ({version}); upgrade jaxvh")
     if header.get("version", 0) < oldest:
+        reads = f"{version} only" if oldest == version else f"{oldest} to {version}"
         raise ValueError(f"{path} has {kind} format version {header.get('version')}, older "
-                         f"than this jaxvh reads ({oldest} to {version}); make it again "
-                         f"with this jaxvh")
+                         f"than this jaxvh reads ({reads}); make it again with this jaxvh")
