@@ -92,19 +92,11 @@ def parse_args(argv):
         ap.error("--subjects, --particles >= 1, --frames >= 2, --diagnose-every >= 0")
     if a.filter_seed is None:
         a.filter_seed = a.seed
-    fields = tracker.TrackerParams._fields
     try:
-        a.params = {k: float(v) for k, v in (kv.split("=") for kv in a.params.split(",") if kv)}
-    except ValueError:
-        ap.error("--params takes name=number pairs")
-    if set(a.params) - set(fields):
-        ap.error(f"--params names must be among {', '.join(fields)}")
+        a.tracker_params, a.params = tracker.parse_params(a.params)
+    except ValueError as err:
+        ap.error(f"--params: {err}")
     return a
-
-
-def tracker_params(overrides: dict) -> tracker.TrackerParams:
-    return tracker.default_params()._replace(
-        **{k: jnp.asarray(v, jnp.float32) for k, v in overrides.items()})
 
 
 def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int):
@@ -221,7 +213,7 @@ def _mean_tree(trees):
 def run(args) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    params = tracker_params(args.params)
+    params = args.tracker_params
     # Tracks are cached under a tag of what they depend on: the model file, and for
     # M4/M5 the particles and the hyperparameters (the detection methods use neither).
     def tag_of(meth, model_digest):

@@ -102,6 +102,8 @@ def track(
     body_height: float = typer.Option(0.0, help="subject height m (0: estimate it from "
                                                 "the visual hulls of the first frames)"),
     seed: int = typer.Option(0, help="seed of the particle filter"),
+    params: str = typer.Option("", help="tracker parameter overrides, e.g. "
+                                        "process_noise=0.2,nu=0.07 (fast motions: see README)"),
     out: Path = typer.Option(Path("track.npz"), help="output: per-frame results (.npz)"),
 ) -> None:
     """Track a sequence: per-frame joint angles and orientation (and errors vs ground truth)."""
@@ -111,6 +113,10 @@ def track(
     from jaxvh import evaluate, model, tracker
     from jaxvh import synth as studio
 
+    try:
+        tracker_params, _ = tracker.parse_params(params)
+    except ValueError as err:
+        raise typer.BadParameter(str(err), param_hint="--params") from None
     seq = studio.load(sequence)
     if cameras == 4:
         seq = evaluate.camera_subset(seq)
@@ -126,7 +132,7 @@ def track(
         body_height = tracker.estimate_body_height(tr, first)
         typer.echo(f"estimated body height {body_height:.3f} m from the visual hull")
     tr = tracker.with_body_height(tr, body_height)
-    r = evaluate.run_sequence(tr, tracker.default_params(), jax.random.key(seed), seq)
+    r = evaluate.run_sequence(tr, tracker_params, jax.random.key(seed), seq)
     np.savez_compressed(out, joint_names=np.array(m.joint_names),
                         **{k: np.asarray(v) for k, v in r.items()})
     fps = 1.0 / np.median(r["step_s"][1:]) if len(r["step_s"]) > 1 else float("nan")

@@ -103,6 +103,29 @@ def default_params() -> TrackerParams:
                          ess_threshold=f(0.5), seed_spread=f(0.1))
 
 
+def parse_params(overrides: str) -> tuple[TrackerParams, dict]:
+    """The default parameters with "name=number,..." overrides (e.g.
+    "process_noise=0.2,nu=0.07"); (params, the overrides as a dict). ValueError names a
+    malformed pair or an unknown name."""
+    pairs = {}
+    for item in filter(None, overrides.split(",")):
+        name, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = float("nan")
+        if not sep or not np.isfinite(number):
+            raise ValueError(f"tracker parameter {item!r} is not name=<finite number>")
+        pairs[name.strip()] = number
+    unknown = set(pairs) - set(TrackerParams._fields)
+    if unknown:
+        raise ValueError(f"unknown tracker parameters {sorted(unknown)}; the names are "
+                         f"{', '.join(TrackerParams._fields)}")
+    params = default_params()._replace(
+        **{k: jnp.asarray(v, jnp.float32) for k, v in pairs.items()})
+    return params, pairs
+
+
 class TrackerState(NamedTuple):
     """key; particles (P, d) latent points predicted for this frame; log_weights (P,)
     normalised; theta_step () int32 index of the last orientation candidate; lost ()

@@ -111,3 +111,16 @@ def test_bad_tracker_settings_are_rejected(trained, test_seq):
         tracker.step_jit(tr, params, state, np.zeros((8, 768, 1024), np.uint8))
     with pytest.raises(ValueError, match="packed silhouettes"):
         tracker.track_jit(tr, params, state, np.zeros((3, 8, 768, 1024), np.uint8))
+
+
+def test_parse_params_overrides_defaults_and_rejects_bad_pairs():
+    params, pairs = tracker.parse_params("process_noise=0.2, nu=0.03")
+    assert pairs == {"process_noise": 0.2, "nu": 0.03}
+    assert float(params.process_noise) == pytest.approx(0.2)
+    assert float(params.nu) == pytest.approx(0.03)
+    assert float(params.w_input) == float(tracker.default_params().w_input)
+    assert tracker.parse_params("")[1] == {}
+    for bad, match in [("nu", "name=<finite number>"), ("nu=abc", "name=<finite number>"),
+                       ("nu=inf", "name=<finite number>"), ("speed=2", "unknown tracker")]:
+        with pytest.raises(ValueError, match=match):
+            tracker.parse_params(bad)
