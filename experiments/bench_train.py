@@ -12,7 +12,8 @@ output, same RBF width. Compile and steady-state times are reported separately
 (steady = the fastest of --repeat calls after the first, each timed after
 block_until_ready; the machine may be shared, the minimum is the least disturbed).
 Our fits run with one BLAS thread (see gpdm.fit); GPy and fastrvm are timed both with
-their default BLAS threads and with one, and the faster counts. Peers that are not installed (the `bench` extra) are skipped with a note.
+their default BLAS threads and with one, and the faster counts. Peers that are not
+installed (the `bench` extra) are skipped with a note.
 """
 
 from __future__ import annotations

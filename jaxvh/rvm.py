@@ -123,11 +123,11 @@ def _refresh(pb, st):
     (`gp.triangular_inverse`) and applied as matrix products: with one BLAS thread a
     triangular solve against the (C, B) right-hand side took 0.35 ms."""
     B = pb.Gp.shape[0] - 1
-    free = st.slots == B
+    free, rows = st.slots == B, pb.Gp[st.slots]
     H = (jnp.diag(jnp.where(free, 1.0, jnp.append(st.alpha, 1.0)[st.slots]))
-         + st.beta * pb.Gp[st.slots][:, st.slots])
+         + st.beta * rows[:, st.slots])
     R = jnp.where(free[:, None] | free[None, :], 0.0, gp.triangular_inverse(gp.cholesky(H)))
-    V, b = R @ pb.Gp[st.slots][:, :B], R @ pb.PTp[st.slots]
+    V, b = R @ rows[:, :B], R @ pb.PTp[st.slots]
     S = st.beta * jnp.diagonal(pb.Gp)[:B] - st.beta**2 * jnp.sum(V * V, axis=0)
     Q = st.beta * pb.PTp[:B] - st.beta**2 * (V.T @ b)
     return st._replace(R=R, S=S, Q=Q)
@@ -209,7 +209,7 @@ def _basis_update(pb, st, alpha_max):
     k = jnp.argmax(st.slots == jnp.where(add, B, j))
     with_j = st.slots.at[k].set(j)           # the slots with j in k, before a deletion
     r = st.R[:, k]
-    sigma_kk = jnp.sum(r * r)
+    sigma_kk = jnp.where(add, 1.0, jnp.sum(r * r))      # Sigma_kk (r = 0 for a free slot)
     # y and the factor kappa of Sigma' - Sigma = kappa y y^T, per action
     e_k = (jnp.arange(with_j.shape[0]) == k).astype(r.dtype)
     y_add = (e_k - st.beta * (st.R @ pb.Gp[j][st.slots]) @ st.R) * jax.lax.rsqrt(
