@@ -97,6 +97,7 @@ class _State(NamedTuple):
     slots: jax.Array      # (C,) int: basis index held by each slot, B when free
     beta: jax.Array       # ()
     R: jax.Array          # (C, C) square root of the posterior covariance: R^T R = Sigma
+    rows: jax.Array       # (C, B + 1) Phi_a^T Phi: the rows of Gp of the slots' basis
     S: jax.Array          # (B,) Tipping & Faul's S_i
     Q: jax.Array          # (B, M) Q_im
     it: jax.Array         # () iterations
@@ -123,7 +124,7 @@ def _refresh(pb, st):
     (`gp.triangular_inverse`) and applied as matrix products: with one BLAS thread a
     triangular solve against the (C, B) right-hand side took 0.35 ms."""
     B = pb.Gp.shape[0] - 1
-    free, rows = st.slots == B, pb.Gp[st.slots]
+    free, rows = st.slots == B, st.rows
     H = (jnp.diag(jnp.where(free, 1.0, jnp.append(st.alpha, 1.0)[st.slots]))
          + st.beta * rows[:, st.slots])
     R = jnp.where(free[:, None] | free[None, :], 0.0, gp.triangular_inverse(gp.cholesky(H)))
@@ -150,7 +151,7 @@ def _noise_update(pb, st, alpha_max):
     1 / (alpha_i + s_i)), so the current S gives it without another factorisation."""
     mu, M = _mean(pb, st), st.Q.shape[1]
     resid = (pb.TT - 2 * jnp.sum(mu * pb.PTp[st.slots])
-             + jnp.sum(mu * (pb.Gp[st.slots][:, st.slots] @ mu)))
+             + jnp.sum(mu * (st.rows[:, st.slots] @ mu)))
     gamma = jnp.where(st.active, st.S / jnp.where(st.active, st.alpha, 1.0), 0.0)
     beta = M * jnp.maximum(pb.N - jnp.sum(gamma), 1.0) / jnp.maximum(resid, 1e-12 * pb.TT)
     return _choose(_refresh(pb, st._replace(beta=beta, it=st.it + 1,
@@ -201,7 +202,9 @@ def _basis_update(pb, st, alpha_max):
       beta Sigma Phi_a^T phi_j), sigma = 1 / (alpha_j + S_j): row k of R' is y^T (free
       rows of R are zero).
     Then S_i -/+= beta^2 (y^T Phi_a^T phi_i)^2 times c, 1 / Sigma_kk or 1, likewise Q.
-    Every `noise_every` iterations R, S and Q are computed afresh."""
+    R is read in two passes (R g and w^T R, with w = beta R g or r), as r^T R serves
+    the re-estimation and the reflection too. Every `noise_every` iterations R, S and
+    Q are computed afresh."""
     B = st.S.shape[0]
     act, alpha, S, Q = st.active, st.alpha, st.S, st.Q
     j, new_alpha_j = st.best, st.best_alpha
@@ -210,31 +213,33 @@ def _basis_update(pb, st, alpha_max):
     with_j = st.slots.at[k].set(j)           # the slots with j in k, before a deletion
     r = st.R[:, k]
     sigma_kk = jnp.where(add, 1.0, jnp.sum(r * r))      # Sigma_kk (r = 0 for a free slot)
-    # y and the factor kappa of Sigma' - Sigma = kappa y y^T, per action
     e_k = (jnp.arange(with_j.shape[0]) == k).astype(r.dtype)
-    y_add = (e_k - st.beta * (st.R @ pb.Gp[j][st.slots]) @ st.R) * jax.lax.rsqrt(
-        jnp.where(add, new_alpha_j + S[j], 1.0))
+    # y and the factor kappa of Sigma' - Sigma = kappa y y^T, per action
+    v = jnp.where(add, st.beta * (st.R @ pb.Gp[j][st.slots]), r) @ st.R
+    y = jnp.where(add, (e_k - v) * jax.lax.rsqrt(jnp.where(add, new_alpha_j + S[j], 1.0)), v)
     d_alpha = jnp.where(add | delete, 0.0, new_alpha_j - alpha[j])
-    y = jnp.where(add, y_add, r @ st.R)
     kappa = jnp.where(add, 1.0, jnp.where(delete, -1.0 / sigma_kk,
                                           -d_alpha / (1.0 + d_alpha * sigma_kk)))
-    # y^T Phi_a^T Phi (B,) and y^T Phi_a^T T (M,), j in slot k: Phi^T Phi times y
-    # scattered to the basis functions (a contiguous product; no (C, B) gather)
-    y_basis = jnp.zeros(B + 1, y.dtype).at[with_j].add(y)
-    u, f = (pb.Gp @ y_basis)[:B], y_basis @ pb.PTp
+    # y^T Phi_a^T Phi (B,) and y^T Phi_a^T T (M,), j in slot k; read from the updated
+    # rows (so that they are updated in place), in which a deleted j's row is zero
+    rows = st.rows.at[k].set(jnp.where(add, pb.Gp[j], jnp.where(delete, 0.0, st.rows[k])))
+    u = (y @ rows + jnp.where(delete, y[k], 0.0) * pb.Gp[j])[:B]
+    f = y @ pb.PTp[with_j]
     S = S - st.beta**2 * kappa * u * u
     Q = Q - st.beta**2 * kappa * jnp.outer(u, f)
-    # R: re-estimation (I - a r r^T) R; deletion Householder, then row k dropped; addition
-    a_reest = (1.0 - jax.lax.rsqrt(1.0 + d_alpha * sigma_kk)) / sigma_kk
-    w = r + e_k * jnp.where(r[k] < 0, -1.0, 1.0) * jnp.sqrt(sigma_kk)
-    z = jnp.where(delete, w, r)
-    c = jnp.where(add, 0.0, jnp.where(delete, 2.0 / jnp.sum(w * w), a_reest))
-    R = st.R - c * jnp.outer(z, z @ st.R)
-    R = R.at[k].set(jnp.where(add, y, jnp.where(delete, 0.0, R[k])))
+    # R: re-estimation (I - a r r^T) R = R - a r v^T; deletion: the reflection I - c z
+    # z^T, z = r + s e_k, z^T R = v + s R_k, then row k dropped; addition: row k = y
+    s_k = jnp.where(r[k] < 0, -1.0, 1.0) * jnp.sqrt(sigma_kk)
+    z = jnp.where(delete, r + s_k * e_k, r)
+    zR = jnp.where(delete, v + s_k * st.R[k], v)
+    c = jnp.where(add, 0.0, jnp.where(delete, 2.0 / jnp.sum(z * z),
+                                      (1.0 - jax.lax.rsqrt(1.0 + d_alpha * sigma_kk)) / sigma_kk))
+    row_k = jnp.where(add, y, jnp.where(delete, 0.0, st.R[k] - c * z[k] * zR))
+    R = jnp.where(e_k[:, None] > 0, row_k[None, :], st.R - c * jnp.outer(z, zR))
     alpha = alpha.at[j].set(jnp.where(delete, alpha[j], new_alpha_j))
     return _choose(st._replace(active=act.at[j].set(~delete), alpha=alpha,
-                               slots=with_j.at[k].set(jnp.where(delete, B, j)), R=R, S=S, Q=Q,
-                               it=st.it + 1), alpha_max)
+                               slots=with_j.at[k].set(jnp.where(delete, B, j)), R=R, rows=rows,
+                               S=S, Q=Q, it=st.it + 1), alpha_max)
 
 
 def _problem(X, T, lengthscale):
@@ -255,8 +260,9 @@ def _start(pb, capacity, alpha_max):
     alpha = jnp.ones(B, norms.dtype).at[j0].set(
         M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
     inf = jnp.asarray(jnp.inf, norms.dtype)
-    st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, jnp.full(capacity, B).at[0].set(j0),
-                beta, jnp.zeros((capacity, capacity), norms.dtype), jnp.zeros_like(norms),
+    slots = jnp.full(capacity, B).at[0].set(j0)
+    st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, slots, beta,
+                jnp.zeros((capacity, capacity), norms.dtype), pb.Gp[slots], jnp.zeros_like(norms),
                 jnp.zeros_like(PT), jnp.asarray(0), j0, inf, inf, inf)
     return _choose(_refresh(pb, st), alpha_max)
 
