@@ -21,7 +21,10 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
 7. the weighted mean of the particles -> RVM -> pose latent -> PCA inverse -> angles;
 8. systematic resampling when the effective sample size falls under
    `ess_threshold * n_particles`, then particles shifted by mu_X (7) plus Gaussian
-   process noise.
+   noise of variance sigma_n^2 + process_noise^2: the GPDM's learned dynamics noise
+   (its prediction x_t ~ N(mu_X, sigma_n^2 I) at the training points) and the
+   paper's extra diffusion. sigma_n ranks motions by how unpredictable they are
+   (0.02-0.03 on the default clips, 0.14 on a punch).
 
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
 silhouettes, a subject out of view) leaves the weights and the orientation as they
@@ -83,8 +86,8 @@ class TrackerParams(NamedTuple):
     """Continuous hyperparameters (arrays, differentiable): nu (likelihood width,
     latent units squared), w_particle / w_input (reliability weights of (10)),
     penalty_const (C^p of (8), radius units / H), process_noise (latent std per
-    frame), ess_threshold (fraction of n_particles), seed_spread (latent std of
-    re-seeded particles)."""
+    frame, added to the GPDM's dynamics noise), ess_threshold (fraction of
+    n_particles), seed_spread (latent std of re-seeded particles)."""
 
     nu: jax.Array
     w_particle: jax.Array
@@ -347,8 +350,8 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         particles = jnp.where(do_resample, particles[idx], particles)
         log_w = jnp.where(do_resample, -jnp.log(P), log_w)
         noise = jax.random.normal(k_noise, particles.shape, particles.dtype)
-        particles = (jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles)
-                     + params.process_noise * noise)
+        spread = jnp.sqrt(params.process_noise**2 + model.gpdm.dyn.kernel.noise())
+        particles = jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles) + spread * noise
     else:
         ess = jnp.float32(P)
         if tracker.method == "M1":

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxvh import synth, tracker
+from jaxvh import gpdm, synth, tracker
 
 
 @pytest.fixture(scope="module")
@@ -124,3 +124,23 @@ def test_parse_params_overrides_defaults_and_rejects_bad_pairs():
                        ("nu=inf", "name=<finite number>"), ("speed=2", "unknown tracker")]:
         with pytest.raises(ValueError, match=match):
             tracker.parse_params(bad)
+
+
+@pytest.mark.parametrize("extra", [0.0, 0.05])
+def test_particles_move_by_the_gpdm_dynamics_noise_plus_process_noise(extra, trained, test_seq):
+    """From particles all at one training latent point, the predicted particles scatter
+    around mu_X with the GPDM's learned dynamics noise variance plus process_noise^2."""
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                              body_height=test_seq.subject.height, n_particles=512)
+    params = tracker.default_params()._replace(process_noise=jnp.float32(extra))
+    frame = test_seq.frame_silhouettes(0)
+    x0 = m.gpdm.X[10]
+    state = tracker.init(tr, params, jax.random.key(1), frame)
+    state = state._replace(particles=jnp.broadcast_to(x0, state.particles.shape))
+    new, est = tracker.step_jit(tr, params, state, jnp.asarray(frame))
+    assert bool(est.valid)
+    moved = np.asarray(new.particles, np.float64) - np.asarray(gpdm.mu_X(m.gpdm, x0))
+    expected = float(m.gpdm.dyn.kernel.noise()) + extra**2
+    assert np.abs(moved.mean(0)).max() < 4 * np.sqrt(expected / len(moved))
+    assert np.var(moved) == pytest.approx(expected, rel=0.1)     # 3072 samples: +-2.6 %
