@@ -133,7 +133,7 @@ def bench_rvm(V, Z, Vt, Zt, repeat):
     train_mean = np.asarray(mean_of(jnp.asarray(V, jnp.float32)))
     return {"rvm_fit_s": steady, "rvm_compile_s": first - steady,
             "rvm_relevance_vectors": info.relevance_vectors, "rvm_iterations": info.iterations,
-            "rvm_converged": info.converged, "rvm_predict_256_s": pred_s,
+            "rvm_converged": info.converged, "rvm_full": info.full, "rvm_predict_256_s": pred_s,
             "rvm_heldout_rmse": float(np.sqrt(np.mean((mean - Zt) ** 2))),
             "rvm_train_rmse": float(np.sqrt(np.mean((train_mean - Z) ** 2)))}, \
         float(model.lengthscale)
@@ -220,7 +220,8 @@ def main():
         ("  default BLAS threads", "gpy_gplvm_fit_default_threads_s"),
         ("  one BLAS thread", "gpy_gplvm_fit_one_blas_thread_s"),
         ("RVM fit (steady, s)", "rvm_fit_s"), ("RVM compile (s)", "rvm_compile_s"),
-        ("RVM relevance vectors", "rvm_relevance_vectors"), ("RVM iterations", "rvm_iterations"),
+        ("RVM relevance vectors", "rvm_relevance_vectors"),
+        ("RVM slots all used (capacity hit)", "rvm_full"), ("RVM iterations", "rvm_iterations"),
         ("RVM predict 256 queries (s)", "rvm_predict_256_s"),
         ("RVM held-out RMSE", "rvm_heldout_rmse"), ("RVM train RMSE", "rvm_train_rmse"),
         ("fastrvm 6 fits (s), the faster of", "fastrvm_fit_s"),

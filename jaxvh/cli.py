@@ -88,6 +88,9 @@ def train(
                f"pose dimensions {summary['pose_dim']}; GPDM objective "
                f"{summary['gpdm_objective']:.1f} after {summary['gpdm_steps']} steps")
     typer.echo("relevance vectors: " + ", ".join(f"{k} {v}" for k, v in rv.items()))
+    if summary["rvm_full"]:
+        typer.echo(f"filled all {m.config.rvm_capacity} slots (TrainConfig.rvm_capacity): "
+                   + ", ".join(summary["rvm_full"]))
     typer.echo(f"trained in {summary['seconds']:.1f} s -> {out}")
 
 

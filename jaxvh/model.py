@@ -47,7 +47,9 @@ class TrainConfig(NamedTuple):
     budget; balanced: B-GPDM weighting; pose_cumulative: variance kept by the pose
     PCA (0.995, not the paper's 0.95: on the studio the 0.95 eigenspace alone costs
     2.1-4.7 degrees, more than direct detection errs; chosen on validation subjects);
-    rvm_capacity: most active basis functions of each RVM."""
+    rvm_capacity: most active basis functions of each RVM (the summary's `rvm_full`
+    names the maps that used all of them; on the studio f^-1 and the direct map do,
+    and no cap, 136-210 relevance vectors, changed no validation error measurably)."""
 
     latent_dim: int = 6
     gpdm_steps: int = 200
@@ -179,6 +181,7 @@ def train(sequence, config: TrainConfig = TrainConfig(), *, progress: bool = Tru
         "latent_dim": int(config.latent_dim), "pose_dim": int(pose_space.components.shape[0]),
         "gpdm_objective": float(gpdm_info.objective), "gpdm_steps": int(gpdm_info.steps),
         "relevance_vectors": {k: int(v[0].n_relevance) for k, v in fits.items()},
+        "rvm_full": sorted(k for k, v in fits.items() if v[1].full),
         "seconds": round(time.perf_counter() - start, 2),
     }
     return model, summary

@@ -23,6 +23,12 @@ def test_train_summary_and_maps(trained):
     seq, m, summary = trained
     assert summary["latent_dim"] == 6 and summary["frames"] == 60
     assert 1 <= summary["pose_dim"] <= 28
+    # A map is reported full exactly when its relevance vectors and bias fill the slots.
+    slots = min(m.config.rvm_capacity, summary["frames"] + 1)
+    for name in summary["relevance_vectors"]:
+        rvm_map = getattr(m, name)
+        used = rvm_map.n_relevance + int(np.isfinite(np.asarray(rvm_map.alpha)[-1]))
+        assert (name in summary["rvm_full"]) == (used == slots)
     X = np.asarray(m.gpdm.X)
     # f^-1 maps the training descriptors back near their own latent points.
     Xhat, _ = jax.vmap(lambda v: rvm.predict(m.inverse_map, v))(m.train_descriptors)

@@ -125,9 +125,16 @@ def test_rvm_fit_matches_closed_form_on_its_relevance_vectors(x64):
 def test_rvm_sinc_heldout_error_and_sparsity():
     X, y, Xt, yt = sinc_data()
     model, info = rvm.fit(X, y, lengthscale=2.0)
-    assert info.converged and 3 <= info.relevance_vectors <= 15
+    assert info.converged and 3 <= info.relevance_vectors <= 15 and not info.full
     assert _rmse(model, Xt, yt) < 0.04
     assert 0.05 < float(np.sqrt(model.noise) * model.y_scale[0]) < 0.15   # true noise std 0.1
+
+
+def test_rvm_capacity_caps_the_active_set_and_says_so():
+    X, y, Xt, yt = sinc_data()
+    model, info = rvm.fit(X, y, lengthscale=2.0, capacity=4)
+    assert info.full and info.relevance_vectors + info.bias == 4
+    assert np.isfinite(_rmse(model, Xt, yt))
 
 
 def test_rvm_predict_is_jittable_vmappable_float32():
