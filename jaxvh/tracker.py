@@ -23,8 +23,8 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
    `ess_threshold * n_particles`, then particles shifted by mu_X (7) plus Gaussian
    noise of variance sigma_n^2 + process_noise^2: the GPDM's learned dynamics noise
    (its prediction x_t ~ N(mu_X, sigma_n^2 I) at the training points) and an extra
-   diffusion (the paper shifts by (7) and names no noise). sigma_n ranks motions by how unpredictable they are
-   (0.02-0.03 on the default clips, 0.14 on a punch).
+   diffusion (the paper shifts by (7) and names no noise). sigma_n ranks motions by
+   how unpredictable they are (0.02-0.03 on the default clips, 0.14 on a punch).
 
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
 silhouettes, a subject out of view) leaves the weights and the orientation as they

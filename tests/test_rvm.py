@@ -61,8 +61,7 @@ def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64
     alpha, beta = rng.uniform(0.5, 2.0, size=B), 4.0
     st = rvm._refresh(pb, rvm._State(jnp.ones(B, bool), jnp.asarray(alpha), jnp.arange(B),
                                      jnp.asarray(beta), jnp.zeros((B, B)), pb.Gp[:B],
-                                     jnp.zeros(B),
-                                     jnp.zeros((B, 3)), 0, 0, 1.0, 0.0, 0.0))
+                                     jnp.zeros(B), jnp.zeros((B, 3)), 0, 0, 1.0, 0.0, 0.0))
     Sigma, mu, S, Q = _dense_posterior(Phi, T, np.ones(B, bool), alpha, beta)
     np.testing.assert_allclose(rvm._covariance(st), Sigma, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(rvm._mean(pb, st), mu, rtol=1e-8, atol=1e-10)
