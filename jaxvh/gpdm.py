@@ -46,6 +46,7 @@ __all__ = [
     "GPDMData",
     "GPDMFitError",
     "GPDMParams",
+    "dynamics_noise",
     "fit",
     "init_params",
     "mu_V",
@@ -210,6 +211,11 @@ def sigma2_V(model: GPDM, x: jax.Array) -> jax.Array:
 def mu_X(model: GPDM, x: jax.Array) -> jax.Array:
     """Dynamics mean, x_{t-1} -> x_t, eq. (7); (d,) -> (d,)."""
     return model.dyn.mean(x)
+
+
+def dynamics_noise(model: GPDM) -> jax.Array:
+    """The learned noise variance of the dynamics (latent units^2, per dimension); ()."""
+    return model.dyn.kernel.noise()
 
 
 _BAR: list = []  # the tqdm bar of the fit in progress, ticked from inside the solver

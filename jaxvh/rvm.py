@@ -97,7 +97,8 @@ class _State(NamedTuple):
     slots: jax.Array      # (C,) int: basis index held by each slot, B when free
     beta: jax.Array       # ()
     R: jax.Array          # (C, C) square root of the posterior covariance: R^T R = Sigma
-    rows: jax.Array       # (C, B + 1) Phi_a^T Phi: the rows of Gp of the slots' basis
+    rows: jax.Array       # (C, B + 1) Phi_a^T Phi = Gp[slots], kept so an action updates
+                          # one row in place instead of gathering (C, B) each time
     S: jax.Array          # (B,) Tipping & Faul's S_i
     Q: jax.Array          # (B, M) Q_im
     it: jax.Array         # () iterations

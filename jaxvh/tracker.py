@@ -350,7 +350,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         particles = jnp.where(do_resample, particles[idx], particles)
         log_w = jnp.where(do_resample, -jnp.log(P), log_w)
         noise = jax.random.normal(k_noise, particles.shape, particles.dtype)
-        spread = jnp.sqrt(params.process_noise**2 + model.gpdm.dyn.kernel.noise())
+        spread = jnp.sqrt(params.process_noise**2 + gpdm.dynamics_noise(model.gpdm))
         particles = jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles) + spread * noise
     else:
         ess = jnp.float32(P)
