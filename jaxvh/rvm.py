@@ -14,7 +14,8 @@ marginal likelihood most. The posterior is carried as a square root R of its
 covariance (R^T R = Sigma), updated in O(C^2) per action together with S and Q in
 O(C B), as square-root filters do (Tipping & Faul's rank-one updates of Sigma itself
 drift within a few steps on these ill-conditioned H); every `noise_every` iterations
-beta is re-estimated and R, S, Q are computed afresh from a Cholesky factor. Pruning
+(more seldom while it settles) beta is re-estimated and R, S, Q are computed afresh
+from a Cholesky factor. Pruning
 is a mask over the B basis functions and the posterior lives in a fixed number of
 slots (`capacity`), so every shape is static and the whole fit is one
 `lax.while_loop`. It stops when the best of all candidate actions (add, re-estimate or
@@ -95,6 +96,7 @@ class _State(NamedTuple):
     active: jax.Array     # (B,) bool
     alpha: jax.Array      # (B,), meaningful where active
     slots: jax.Array      # (C,) int: basis index held by each slot, B when free
+    n_active: jax.Array   # () int: occupied slots
     beta: jax.Array       # ()
     R: jax.Array          # (C, C) square root of the posterior covariance: R^T R = Sigma
     rows: jax.Array       # (C, B + 1) Phi_a^T Phi = Gp[slots], kept so an action updates
@@ -163,7 +165,7 @@ def _noise_update(pb, st, alpha_max):
 def _choose(st, alpha_max):
     """The add, re-estimate or delete action with the largest log-ML gain, from S and Q
     (Tipping & Faul eqs. 27-32, summed over outputs; halved: L has 1/2 in front)."""
-    B, M = st.S.shape[0], st.Q.shape[1]
+    M = st.Q.shape[1]
     act, alpha, S, Q = st.active, st.alpha, st.S, st.Q
     denom = jnp.where(act, alpha - S, 1.0)
     s = jnp.where(act, alpha * S / denom, S)
@@ -173,16 +175,18 @@ def _choose(st, alpha_max):
     relevant = theta > 0
     new_alpha = jnp.where(relevant, s**2 / jnp.where(relevant, theta, 1.0), jnp.inf)
     Q2 = jnp.sum(Q**2, axis=1)
+    # each gain is (a - M log1p(b)) / 2, with one log per basis function
     delta = 1.0 / jnp.where(relevant, new_alpha, 1.0) - 1.0 / jnp.where(act, alpha, 1.0)
-    g_reest = 0.5 * (delta * Q2 / (delta * S + 1.0) - M * jnp.log1p(S * delta))
-    ratio = Q2 / (M * S)
-    g_add = 0.5 * M * (ratio - 1.0 - jnp.log(jnp.where(relevant, ratio, 1.0)))
     safe_alpha = jnp.where(act, alpha, 1.0)
-    g_del = -0.5 * (q2 / (s + safe_alpha) - M * jnp.log1p(s / safe_alpha))
-    can_add = relevant & (new_alpha < alpha_max) & jnp.any(st.slots == B)
-    gain = jnp.where(act & relevant, g_reest,
-                     jnp.where(act, jnp.where(jnp.sum(act) > 1, g_del, -jnp.inf),
-                               jnp.where(can_add, g_add, -jnp.inf)))
+    ratio = Q2 / (M * S)
+    a = jnp.where(act, jnp.where(relevant, delta * Q2 / (delta * S + 1.0), -q2 / (s + safe_alpha)),
+                  M * (ratio - 1.0))
+    b = jnp.where(act, jnp.where(relevant, S * delta, -s / (s + safe_alpha)),
+                  jnp.where(relevant, ratio - 1.0, 0.0))
+    gain = 0.5 * (a - M * jnp.log1p(b))
+    can_add = relevant & (new_alpha < alpha_max) & (st.n_active < st.slots.shape[0])
+    gain = jnp.where(act, jnp.where(relevant | (st.n_active > 1), gain, -jnp.inf),
+                     jnp.where(can_add, gain, -jnp.inf))
     # a basis function (nearly) in the span of the active ones has S ~ 0: no candidate
     gain = jnp.where(jnp.isfinite(gain) & (S > 1e-10 * jnp.max(S)), gain, -jnp.inf)
     j = jnp.argmax(gain)
@@ -239,13 +243,16 @@ def _basis_update(pb, st, alpha_max):
     R = jnp.where(e_k[:, None] > 0, row_k[None, :], st.R - c * jnp.outer(z, zR))
     alpha = alpha.at[j].set(jnp.where(delete, alpha[j], new_alpha_j))
     return _choose(st._replace(active=act.at[j].set(~delete), alpha=alpha,
-                               slots=with_j.at[k].set(jnp.where(delete, B, j)), R=R, rows=rows,
-                               S=S, Q=Q, it=st.it + 1), alpha_max)
+                               slots=with_j.at[k].set(jnp.where(delete, B, j)),
+                               n_active=st.n_active + jnp.where(add, 1, jnp.where(delete, -1, 0)),
+                               R=R, rows=rows, S=S, Q=Q, it=st.it + 1), alpha_max)
 
 
-def _problem(X, T, lengthscale):
-    """The Gram products of the RBF + bias design matrix on the training inputs."""
-    Phi = design_matrix(X, X, lengthscale)
+def _problem(D2, T, lengthscale):
+    """The Gram products of the RBF + bias design matrix on the training inputs, from
+    their squared distances D2 (N, N)."""
+    rbf = jnp.exp(-0.5 * D2 / lengthscale**2)
+    Phi = jnp.concatenate([rbf, jnp.ones((D2.shape[0], 1), rbf.dtype)], axis=1)
     return _Problem(jnp.pad(Phi.T @ Phi, ((0, 1), (0, 1))), jnp.pad(Phi.T @ T, ((0, 1), (0, 0))),
                     jnp.sum(T * T), jnp.asarray(T.shape[0], T.dtype))
 
@@ -262,32 +269,39 @@ def _start(pb, capacity, alpha_max):
         M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
     inf = jnp.asarray(jnp.inf, norms.dtype)
     slots = jnp.full(capacity, B).at[0].set(j0)
-    st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, slots, beta,
+    st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, slots, jnp.asarray(1), beta,
                 jnp.zeros((capacity, capacity), norms.dtype), pb.Gp[slots], jnp.zeros_like(norms),
                 jnp.zeros_like(PT), jnp.asarray(0), j0, inf, inf, inf)
     return _choose(_refresh(pb, st), alpha_max)
 
 
 @eqx.filter_jit
-def _solve(X, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
-    pb = _problem(X, T, lengthscale)
+def _solve(D2, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
+    pb = _problem(D2, T, lengthscale)
     state = _start(pb, capacity, alpha_max)
 
     def cond(st):
         return (st.it < max_iter) & ~((st.gain < tol) & (st.dlogbeta < beta_tol))
 
-    def body(st):
-        # up to noise_every - 1 basis actions, while the best one gains tol; then beta
+    def body(carry):
+        # up to `every` - 1 basis actions, while the best one gains tol; then beta. The
+        # interval doubles (to 8 noise_every at most) while beta moves by < 3 % per update
+        st, every = carry
         start = st.it
         st = jax.lax.while_loop(
-            lambda s: (s.it - start < noise_every - 1) & (s.gain >= tol) & (s.it < max_iter),
+            lambda s: (s.it - start < every - 1) & (s.gain >= tol) & (s.it < max_iter),
             lambda s: _basis_update(pb, s, alpha_max), st)
-        return _noise_update(pb, st, alpha_max)
+        st = _noise_update(pb, st, alpha_max)
+        return st, jnp.where(st.dlogbeta < 0.03, jnp.minimum(2 * every, 8 * noise_every),
+                             noise_every)
 
-    state = jax.lax.while_loop(cond, body, state)
+    state, _ = jax.lax.while_loop(lambda c: cond(c[0]), body, (state, jnp.asarray(noise_every)))
     converged = ~cond(state._replace(it=jnp.asarray(0)))
     state = _refresh(pb, state)     # the final posterior from a fresh root
     return state, _mean(pb, state), _covariance(state), converged
+
+
+_squared_distances = jax.jit(lambda X: gp.squared_distances(X, X))
 
 
 def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter: int = 2000,
@@ -299,7 +313,8 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     sqrt(2). At most `capacity` basis functions are active at once (the posterior
     lives in that many slots; FitInfo.full says when the cap was hit). Every
     `noise_every` iterations the noise is re-estimated (sooner once no basis action
-    gains `tol`); the fit stops after `max_iter` iterations at the latest (plus the
+    gains `tol`; the interval doubles, up to 8 noise_every, while an update moves beta by
+    less than 3 %); the fit stops after `max_iter` iterations at the latest (plus the
     noise update of the last round). Returns the model (compacted to its relevance
     vectors, in the caller's default float dtype) and a FitInfo.
     """
@@ -314,39 +329,37 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     for name, a in (("X", X), ("Y", Y)):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"RVM {name} contains non-finite values")
+    with jax.enable_x64(True):
+        D2 = np.asarray(_squared_distances(jnp.asarray(X)))
     if lengthscale is None:
-        with jax.enable_x64(True):
-            d2 = np.asarray(gp.squared_distances(jnp.asarray(X), jnp.asarray(X)))
-        lengthscale = float(np.sqrt(np.median(d2[np.triu_indices(len(X), 1)]) / 2))
+        lengthscale = float(np.sqrt(np.median(D2[np.triu_indices(len(X), 1)]) / 2))
     if not (np.isfinite(lengthscale) and lengthscale > 0):
         raise ValueError(f"RVM lengthscale must be finite and > 0, got {lengthscale}")
     B = X.shape[0] + 1
     capacity = min(int(capacity), B)
     y_mean = Y.mean(0)
     y_scale = np.where(Y.std(0) > 0, Y.std(0), 1.0)
-    out_dtype = jnp.zeros(()).dtype
     with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
-        T = jnp.asarray((Y - y_mean) / y_scale)
-        st, mu, Sigma, converged = _solve(jnp.asarray(X), T, jnp.asarray(lengthscale), capacity,
-                                      max_iter, noise_every, tol, beta_tol, alpha_max)
-        slots = np.asarray(st.slots)
-        order = np.argsort(slots)
-        order = order[slots[order] < B]                 # occupied slots by basis index
-        basis = slots[order]
-        mu, cov = np.asarray(mu)[order], np.asarray(Sigma)[np.ix_(order, order)]
-        alpha = np.asarray(st.alpha)[basis]
-        has_bias = bool(basis.size and basis[-1] == B - 1)
-        if not has_bias:                                # keep a (zero) bias row
-            mu = np.vstack([mu, np.zeros((1, mu.shape[1]))])
-            cov = np.pad(cov, ((0, 1), (0, 1)))
-            alpha = np.append(alpha, np.inf)
-        idx = basis[:-1] if has_bias else basis
-        model = RVM(jnp.asarray(X[idx]), jnp.asarray(mu), jnp.asarray(cov), jnp.asarray(alpha),
-                    jnp.asarray(1.0 / st.beta), jnp.asarray(lengthscale), jnp.asarray(y_mean),
-                    jnp.asarray(y_scale))
-        info = FitInfo(int(st.it), bool(converged), float(st.gain), len(idx), has_bias,
-                       len(basis) == capacity)
-        return model.astype(out_dtype), info
+        out = _solve(jnp.asarray(D2), jnp.asarray((Y - y_mean) / y_scale), jnp.asarray(lengthscale),
+                     capacity, max_iter, noise_every, tol, beta_tol, alpha_max)
+        st, mu, Sigma, converged = jax.device_get(out)
+    slots = st.slots
+    order = np.argsort(slots)
+    order = order[slots[order] < B]                 # occupied slots by basis index
+    basis = slots[order]
+    mu, cov, alpha = mu[order], Sigma[np.ix_(order, order)], st.alpha[basis]
+    has_bias = bool(basis.size and basis[-1] == B - 1)
+    if not has_bias:                                # keep a (zero) bias row
+        mu = np.vstack([mu, np.zeros((1, mu.shape[1]))])
+        cov = np.pad(cov, ((0, 1), (0, 1)))
+        alpha = np.append(alpha, np.inf)
+    idx = basis[:-1] if has_bias else basis
+    dtype = jnp.zeros(()).dtype                     # the caller's default float dtype
+    model = RVM(*(jnp.asarray(np.asarray(a, dtype)) for a in (
+        X[idx], mu, cov, alpha, 1.0 / st.beta, lengthscale, y_mean, y_scale)))
+    info = FitInfo(int(st.it), bool(converged), float(st.gain), len(idx), has_bias,
+                   len(basis) == capacity)
+    return model, info
 
 
 def predict(model: RVM, x: jax.Array) -> tuple[jax.Array, jax.Array]:

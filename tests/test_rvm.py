@@ -52,14 +52,23 @@ def _dense_posterior(Phi, T, active, alpha, beta):
     return Sigma, beta * Sigma @ Pa.T @ T, np.sum(Phi * C_inv_Phi, 0), C_inv_Phi.T @ T
 
 
+def _dense_log_ml(Phi, T, active, alpha, beta):
+    """Log marginal likelihood of T (N, M) under C = beta^-1 I + Phi_a A^-1 Phi_a^T."""
+    Pa = Phi[:, active]
+    C = np.eye(len(Phi)) / beta + Pa @ np.diag(1.0 / alpha[active]) @ Pa.T
+    N, M = T.shape
+    return -0.5 * (M * (N * np.log(2 * np.pi) + np.linalg.slogdet(C)[1])
+                   + np.sum(T * np.linalg.solve(C, T)))
+
+
 def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64):
     rng = np.random.default_rng(2)
     X, T = rng.normal(size=(30, 2)), rng.normal(size=(30, 3))
     Phi = np.asarray(rvm.design_matrix(jnp.asarray(X), jnp.asarray(X), 1.3))
-    pb = rvm._problem(jnp.asarray(X), jnp.asarray(T), 1.3)
+    pb = rvm._problem(rvm._squared_distances(jnp.asarray(X)), jnp.asarray(T), 1.3)
     B = Phi.shape[1]
     alpha, beta = rng.uniform(0.5, 2.0, size=B), 4.0
-    st = rvm._refresh(pb, rvm._State(jnp.ones(B, bool), jnp.asarray(alpha), jnp.arange(B),
+    st = rvm._refresh(pb, rvm._State(jnp.ones(B, bool), jnp.asarray(alpha), jnp.arange(B), B,
                                      jnp.asarray(beta), jnp.zeros((B, B)), pb.Gp[:B],
                                      jnp.zeros(B), jnp.zeros((B, 3)), 0, 0, 1.0, 0.0, 0.0))
     Sigma, mu, S, Q = _dense_posterior(Phi, T, np.ones(B, bool), alpha, beta)
@@ -77,13 +86,14 @@ def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64
 def test_rvm_square_root_updates_match_dense_posterior_after_each_action(x64):
     """Additions, re-estimations and deletions update R, S, Q without refactoring: after
     every action of 60 iterations (a noise update every 10th, as in fit) they equal the
-    dense posterior of the new active set."""
+    dense posterior of the new active set, and the gain the action was chosen for equals
+    the change of the dense log marginal likelihood."""
     rng = np.random.default_rng(0)
     X = rng.uniform(-10, 10, size=(40, 1))
     T = np.stack([np.sinc(X[:, 0] / np.pi), np.cos(X[:, 0] / 3)], 1) + 0.1 * rng.normal(size=(40, 2))
     T = (T - T.mean(0)) / T.std(0)
     Phi = np.asarray(rvm.design_matrix(jnp.asarray(X), jnp.asarray(X), 2.0))
-    pb = rvm._problem(jnp.asarray(X), jnp.asarray(T), 2.0)
+    pb = rvm._problem(rvm._squared_distances(jnp.asarray(X)), jnp.asarray(T), 2.0)
     st = rvm._start(pb, 24, 1e12)
     update = jax.jit(lambda s: rvm._basis_update(pb, s, 1e12))
     noise = jax.jit(lambda s: rvm._noise_update(pb, s, 1e12))
@@ -95,8 +105,12 @@ def test_rvm_square_root_updates_match_dense_posterior_after_each_action(x64):
         new = update(st)
         n_old, n_new = int(st.active.sum()), int(new.active.sum())
         kinds.add("add" if n_new > n_old else "delete" if n_new < n_old else "re-estimate")
+        before = _dense_log_ml(Phi, T, np.asarray(st.active), np.asarray(st.alpha), float(st.beta))
+        after = _dense_log_ml(Phi, T, np.asarray(new.active), np.asarray(new.alpha), float(new.beta))
+        np.testing.assert_allclose(after - before, st.gain, rtol=1e-6, atol=1e-9)
         st = new
         active, alpha = np.asarray(st.active), np.asarray(st.alpha)
+        assert int(st.n_active) == active.sum() == np.sum(np.asarray(st.slots) < len(active))
         Sigma, _, S, Q = _dense_posterior(Phi, T, active, alpha, float(st.beta))
         slots = np.asarray(st.slots)
         on = slots < len(active)
