@@ -297,8 +297,9 @@ def _solve(D2, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, a
 
     state, _ = jax.lax.while_loop(lambda c: cond(c[0]), body, (state, jnp.asarray(noise_every)))
     converged = ~cond(state._replace(it=jnp.asarray(0)))
-    state = _refresh(pb, state)     # the final posterior from a fresh root
-    return state, _mean(pb, state), _covariance(state), converged
+    # the loop ends on a noise update, so R is a fresh root
+    return (state.slots, state.alpha, state.beta, state.it, state.gain, converged,
+            _mean(pb, state), _covariance(state))
 
 
 _squared_distances = jax.jit(lambda X: gp.squared_distances(X, X))
@@ -330,9 +331,9 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
         if not np.all(np.isfinite(a)):
             raise ValueError(f"RVM {name} contains non-finite values")
     with jax.enable_x64(True):
-        D2 = np.asarray(_squared_distances(jnp.asarray(X)))
+        D2 = _squared_distances(jnp.asarray(X))
     if lengthscale is None:
-        lengthscale = float(np.sqrt(np.median(D2[np.triu_indices(len(X), 1)]) / 2))
+        lengthscale = float(np.sqrt(np.median(np.asarray(D2)[np.triu_indices(len(X), 1)]) / 2))
     if not (np.isfinite(lengthscale) and lengthscale > 0):
         raise ValueError(f"RVM lengthscale must be finite and > 0, got {lengthscale}")
     B = X.shape[0] + 1
@@ -340,14 +341,13 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     y_mean = Y.mean(0)
     y_scale = np.where(Y.std(0) > 0, Y.std(0), 1.0)
     with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
-        out = _solve(jnp.asarray(D2), jnp.asarray((Y - y_mean) / y_scale), jnp.asarray(lengthscale),
+        out = _solve(D2, jnp.asarray((Y - y_mean) / y_scale), jnp.asarray(lengthscale),
                      capacity, max_iter, noise_every, tol, beta_tol, alpha_max)
-        st, mu, Sigma, converged = jax.device_get(out)
-    slots = st.slots
+        slots, alpha, beta, iterations, gain, converged, mu, Sigma = jax.device_get(out)
     order = np.argsort(slots)
     order = order[slots[order] < B]                 # occupied slots by basis index
     basis = slots[order]
-    mu, cov, alpha = mu[order], Sigma[np.ix_(order, order)], st.alpha[basis]
+    mu, cov, alpha = mu[order], Sigma[np.ix_(order, order)], alpha[basis]
     has_bias = bool(basis.size and basis[-1] == B - 1)
     if not has_bias:                                # keep a (zero) bias row
         mu = np.vstack([mu, np.zeros((1, mu.shape[1]))])
@@ -356,8 +356,8 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     idx = basis[:-1] if has_bias else basis
     dtype = jnp.zeros(()).dtype                     # the caller's default float dtype
     model = RVM(*(jnp.asarray(np.asarray(a, dtype)) for a in (
-        X[idx], mu, cov, alpha, 1.0 / st.beta, lengthscale, y_mean, y_scale)))
-    info = FitInfo(int(st.it), bool(converged), float(st.gain), len(idx), has_bias,
+        X[idx], mu, cov, alpha, 1.0 / beta, lengthscale, y_mean, y_scale)))
+    info = FitInfo(int(iterations), bool(converged), float(gain), len(idx), has_bias,
                    len(basis) == capacity)
     return model, info
 
