@@ -15,13 +15,12 @@ covariance (R^T R = Sigma), updated in O(C^2) per action together with S and Q i
 O(C B), as square-root filters do (Tipping & Faul's rank-one updates of Sigma itself
 drift within a few steps on these ill-conditioned H); every `noise_every` iterations
 (more seldom while it settles) beta is re-estimated and R, S, Q are computed afresh
-from a Cholesky factor. Pruning
-is a mask over the B basis functions and the posterior lives in a fixed number of
-slots (`capacity`), so every shape is static and the whole fit is one
-`lax.while_loop`. It stops when the best of all candidate actions (add, re-estimate or
-delete any basis function) would raise the log marginal likelihood by less than `tol`
-nats and the last noise update moved log beta by less than `beta_tol`: the fit is then
-at a local optimum to within `tol`.
+from a Cholesky factor. Pruning is a mask over the B basis functions and the posterior
+lives in a fixed number of slots (`capacity`), so every shape is static and the whole
+fit is one `lax.while_loop`. It stops when the best of all candidate actions (add,
+re-estimate or delete any basis function) would raise the log marginal likelihood by
+less than `tol` nats and the last noise update moved log beta by less than `beta_tol`:
+the fit is then at a local optimum to within `tol`.
 """
 
 from __future__ import annotations
