@@ -2,6 +2,7 @@
 
     python experiments/bench_train.py            # table
     python experiments/bench_train.py --json     # table, then one JSON line
+    python experiments/bench_train.py --rvm-seeds 0-31 --json   # RVM vs fastrvm per seed
 
 Data: a smooth 6-D latent trajectory (a looping motion: sums of sinusoids) pushed
 through a random two-layer tanh map into D = 160 "descriptors" with noise; a second
@@ -13,7 +14,8 @@ output, same RBF width. Compile and steady-state times are reported separately
 block_until_ready; the machine may be shared, the minimum is the least disturbed).
 Our fits run with one BLAS thread (see gpdm.fit); GPy and fastrvm are timed both with
 their default BLAS threads and with one, and the faster counts. Peers that are not
-installed (the `bench` extra) are skipped with a note.
+installed (the `bench` extra) are skipped with a note. `--rvm-seeds A-B` runs only the
+RVM against fastrvm, on the data of each seed in A..B, and reports the ratios.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import threadpoolctl
+from tqdm.auto import tqdm
 
 from jaxvh import gpdm, rvm
 
@@ -165,6 +168,40 @@ def bench_peer(name, module, make, V, Z, Vt, Zt, repeat):
             f"{name}_relevance_vectors": n_rv}, None
 
 
+def fastrvm_maker(lengthscale):
+    """fastrvm's RVR with the same RBF width as ours and a bias."""
+    gamma = 1.0 / (2 * lengthscale**2)
+    return lambda: __import__("fastrvm").RVR(kernel="rbf", gamma=gamma, fit_intercept=True)
+
+
+def rvm_seeds(seeds, repeat, as_json):
+    """RVM against fastrvm on the data of each seed: fit times, ratio, held-out errors."""
+    rows = []
+    for seed in tqdm(seeds, desc="seeds"):
+        (Z, V), (Zt, Vt) = data(seed)
+        ours, ls = bench_rvm(V, Z, Vt, Zt, repeat)
+        peer, note = bench_peer("fastrvm", "fastrvm", fastrvm_maker(ls), V, Z, Vt, Zt, repeat)
+        if note:
+            raise SystemExit(note)
+        rows.append({"seed": seed, "rvm_fit_s": ours["rvm_fit_s"],
+                     "fastrvm_fit_s": peer["fastrvm_fit_s"],
+                     "speedup": peer["fastrvm_fit_s"] / ours["rvm_fit_s"],
+                     "rvm_iterations": ours["rvm_iterations"],
+                     "rvm_heldout_rmse": ours["rvm_heldout_rmse"],
+                     "fastrvm_heldout_rmse": peer["fastrvm_heldout_rmse"]})
+    print(f"{'seed':>4} {'RVM s':>8} {'fastrvm s':>10} {'speed-up':>9} {'iterations':>10} "
+          f"{'held-out RMSE ours / fastrvm':>29}")
+    for r in rows:
+        print(f"{r['seed']:>4} {r['rvm_fit_s']:>8.4f} {r['fastrvm_fit_s']:>10.4f} "
+              f"{r['speedup']:>8.2f}x {r['rvm_iterations']:>10} "
+              f"{r['rvm_heldout_rmse']:>14.5f} / {r['fastrvm_heldout_rmse']:.5f}")
+    worst = min(rows, key=lambda r: r["speedup"])
+    print(f"smallest speed-up {worst['speedup']:.2f}x (seed {worst['seed']})")
+    if as_json:
+        print(json.dumps({"device": str(jax.devices()[0]), "rows": rows,
+                          "min_speedup": worst["speedup"], "min_speedup_seed": worst["seed"]}))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -175,7 +212,14 @@ def main():
                     help="steady-state timings are the fastest of this many runs "
                          "(EMRVR runs once)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
+    ap.add_argument("--rvm-seeds", default=None, metavar="A-B",
+                    help="only the RVM against fastrvm, on the data of seeds A..B")
     args = ap.parse_args()
+    if args.rvm_seeds:
+        first, _, last = args.rvm_seeds.partition("-")
+        if not (first.isdigit() and (last or first).isdigit() and int(last or first) >= int(first)):
+            raise SystemExit(f"--rvm-seeds wants A-B with 0 <= A <= B, got {args.rvm_seeds!r}")
+        return rvm_seeds(range(int(first), int(last or first) + 1), args.repeat, args.json)
     run_peers = set(args.peers.split(",")) if args.peers else set()
     (Z, V), (Zt, Vt) = data(args.seed)
     res, notes = {"device": str(jax.devices()[0]), "seed": args.seed, "N": V.shape[0],
@@ -189,12 +233,10 @@ def main():
     r, ls = bench_rvm(V, Z, Vt, Zt, args.repeat)       # first: its compile time is its own
     res.update(r)
     res.update(bench_inverse_map(model, V, Vt))
-    gamma = 1.0 / (2 * ls**2)
     peers = [
-        ("fastrvm", "fastrvm",
-         lambda: __import__("fastrvm").RVR(kernel="rbf", gamma=gamma, fit_intercept=True)),
+        ("fastrvm", "fastrvm", fastrvm_maker(ls)),
         ("sklearn_rvm", "sklearn_rvm",
-         lambda: __import__("sklearn_rvm").EMRVR(kernel="rbf", gamma=gamma)),
+         lambda: __import__("sklearn_rvm").EMRVR(kernel="rbf", gamma=1.0 / (2 * ls**2))),
     ]
     for name, module, make in peers:
         if name not in run_peers:
