@@ -268,10 +268,15 @@ def _start(pb, capacity, alpha_max):
         M * norms[j0] / jnp.maximum(proj - M / beta, 1e-3 * proj))
     inf = jnp.asarray(jnp.inf, norms.dtype)
     slots = jnp.full(capacity, B).at[0].set(j0)
-    st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, slots, jnp.asarray(1), beta,
-                jnp.zeros((capacity, capacity), norms.dtype), pb.Gp[slots], jnp.zeros_like(norms),
-                jnp.zeros_like(PT), jnp.asarray(0), j0, inf, inf, inf)
-    return _choose(_refresh(pb, st), alpha_max)
+    # the posterior of one weight in closed form: Sigma = 1 / (alpha + beta |phi|^2)
+    sigma = 1.0 / (alpha[j0] + beta * norms[j0])
+    g = pb.Gp[j0, :B]
+    R = jnp.zeros((capacity, capacity), norms.dtype).at[0, 0].set(jnp.sqrt(sigma))
+    S = beta * norms - beta**2 * sigma * g**2
+    Q = beta * PT - beta**2 * sigma * jnp.outer(g, PT[j0])
+    st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, slots, jnp.asarray(1), beta, R,
+                pb.Gp[slots], S, Q, jnp.asarray(0), j0, inf, inf, inf)
+    return _choose(st, alpha_max)
 
 
 @eqx.filter_jit
@@ -354,8 +359,8 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
         alpha = np.append(alpha, np.inf)
     idx = basis[:-1] if has_bias else basis
     dtype = jnp.zeros(()).dtype                     # the caller's default float dtype
-    model = RVM(*(jnp.asarray(np.asarray(a, dtype)) for a in (
-        X[idx], mu, cov, alpha, 1.0 / beta, lengthscale, y_mean, y_scale)))
+    model = RVM(*jax.device_put([np.asarray(a, dtype) for a in (
+        X[idx], mu, cov, alpha, 1.0 / beta, lengthscale, y_mean, y_scale)]))
     info = FitInfo(int(iterations), bool(converged), float(gain), len(idx), has_bias,
                    len(basis) == capacity)
     return model, info

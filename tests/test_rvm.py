@@ -95,6 +95,9 @@ def test_rvm_square_root_updates_match_dense_posterior_after_each_action(x64):
     Phi = np.asarray(rvm.design_matrix(jnp.asarray(X), jnp.asarray(X), 2.0))
     pb = rvm._problem(rvm._squared_distances(jnp.asarray(X)), jnp.asarray(T), 2.0)
     st = rvm._start(pb, 24, 1e12)
+    _, _, S, Q = _dense_posterior(Phi, T, np.asarray(st.active), np.asarray(st.alpha), float(st.beta))
+    np.testing.assert_allclose(st.S, S, rtol=1e-8)      # the closed-form start
+    np.testing.assert_allclose(st.Q, Q, rtol=1e-8, atol=1e-12 * np.abs(Q).max())
     update = jax.jit(lambda s: rvm._basis_update(pb, s, 1e12))
     noise = jax.jit(lambda s: rvm._noise_update(pb, s, 1e12))
     kinds = set()
