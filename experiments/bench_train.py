@@ -10,8 +10,9 @@ trajectory (other phase and speed) is held out. GPDM: N = 300, d = 6, 200 optimi
 steps; peer GPy GPLVM (RBF, Q = 6, optimize(max_iters=200)). RVM: descriptors (300 x
 160) -> true latent (6); peers fastrvm RVR and sklearn-rvm EMRVR, one model per
 output, same RBF width. Compile and steady-state times are reported separately
-(steady = the fastest of --repeat calls after the first, each timed after
-block_until_ready; the machine may be shared, the minimum is the least disturbed).
+(steady = the fastest of --repeat calls after the first, and of more until they have
+taken 0.5 s, each timed after block_until_ready; the machine may be shared, the minimum
+is the least disturbed).
 Our fits run with one BLAS thread (see gpdm.fit); GPy and fastrvm are timed both with
 their default BLAS threads and with one, and the faster counts. Peers that are not
 installed (the `bench` extra) are skipped with a note. `--rvm-seeds A-B` runs only the
@@ -61,8 +62,12 @@ def timed(fn, *args, **kw):
 
 
 def best_of(repeat, fn, *args, **kw):
-    """(result, fastest wall time) of `repeat` calls: the least disturbed by other load."""
+    """(result, fastest wall time) of at least `repeat` calls, and of more while they
+    have taken less than 0.5 s in all (at most 50): the least disturbed by other load,
+    and fits of a few ms get as many tries as each other."""
     runs = [timed(fn, *args, **kw) for _ in range(repeat)]
+    while sum(t for _, t in runs) < 0.5 and len(runs) < 50:
+        runs.append(timed(fn, *args, **kw))
     return runs[-1][0], min(t for _, t in runs)
 
 
@@ -209,7 +214,7 @@ def main():
     ap.add_argument("--peers", default="gpy,fastrvm,sklearn_rvm",
                     help="comma-separated peers to run (sklearn_rvm's EMRVR takes minutes)")
     ap.add_argument("--repeat", type=int, default=3,
-                    help="steady-state timings are the fastest of this many runs "
+                    help="steady-state timings are the fastest of at least this many runs "
                          "(EMRVR runs once)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the synthetic data")
     ap.add_argument("--rvm-seeds", default=None, metavar="A-B",
