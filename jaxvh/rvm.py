@@ -61,10 +61,6 @@ class RVM(eqx.Module):
     def n_relevance(self) -> int:
         return self.centres.shape[0]
 
-    def astype(self, dtype) -> RVM:
-        """The same model with every float leaf cast to `dtype`."""
-        return jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, self)
-
 
 class FitInfo(NamedTuple):
     """iterations run; converged flag; log marginal likelihood gain of the last
@@ -87,15 +83,21 @@ def _features(x, centres, lengthscale):
 
 def design_matrix(X, centres, lengthscale):
     """Phi with rows [RBF to each centre, 1]; (N, D), (K, D) -> (N, K + 1)."""
-    rbf = jnp.exp(-0.5 * gp.squared_distances(X, centres) / lengthscale**2)
-    return jnp.concatenate([rbf, jnp.ones((X.shape[0], 1), rbf.dtype)], axis=1)
+    return _rbf_and_bias(gp.squared_distances(X, centres), lengthscale)
+
+
+def _rbf_and_bias(D2, lengthscale):
+    """[exp(-D2 / (2 l^2)), 1] from squared distances D2 (N, K); -> (N, K + 1)."""
+    rbf = jnp.exp(-0.5 * D2 / lengthscale**2)
+    return jnp.concatenate([rbf, jnp.ones((D2.shape[0], 1), rbf.dtype)], axis=1)
 
 
 class _State(NamedTuple):
     active: jax.Array     # (B,) bool
     alpha: jax.Array      # (B,), meaningful where active
     slots: jax.Array      # (C,) int: basis index held by each slot, B when free
-    n_active: jax.Array   # () int: occupied slots
+    n_active: jax.Array   # () int: occupied slots (= sum(active), carried so that
+                          # choosing an action need not count the mask)
     beta: jax.Array       # ()
     R: jax.Array          # (C, C) square root of the posterior covariance: R^T R = Sigma
     rows: jax.Array       # (C, B + 1) Phi_a^T Phi = Gp[slots], kept so an action updates
@@ -250,8 +252,7 @@ def _basis_update(pb, st, alpha_max):
 def _problem(D2, T, lengthscale):
     """The Gram products of the RBF + bias design matrix on the training inputs, from
     their squared distances D2 (N, N)."""
-    rbf = jnp.exp(-0.5 * D2 / lengthscale**2)
-    Phi = jnp.concatenate([rbf, jnp.ones((D2.shape[0], 1), rbf.dtype)], axis=1)
+    Phi = _rbf_and_bias(D2, lengthscale)
     return _Problem(jnp.pad(Phi.T @ Phi, ((0, 1), (0, 1))), jnp.pad(Phi.T @ T, ((0, 1), (0, 0))),
                     jnp.sum(T * T), jnp.asarray(T.shape[0], T.dtype))
 
