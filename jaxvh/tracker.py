@@ -16,26 +16,40 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
 4. v = v^theta-hat;
 5. per particle: carving (9) of v's radius half where r_rv < r_vh, penalty (8), and
    f^-1 of each carved descriptor; c(f^-1(v)) of the input with w_input;
-6. log-likelihoods -|x_i^theta - x_i|^2 / nu + log c(x_i) - log P_i, added to the
-   log-weights;
+6. log-likelihoods -|x_i^theta - x_i|^2 / nu + log c(x_i) - log P_i, plus the log
+   importance ratio prior / proposal of each particle (below);
 7. the weighted mean of the particles -> RVM -> pose latent -> PCA inverse -> angles;
 8. systematic resampling when the effective sample size falls under
-   `ess_threshold * n_particles`, then particles shifted by mu_X (7) plus Gaussian
-   noise of variance sigma_n^2 + process_noise^2: the GPDM's learned dynamics noise
-   (its prediction x_t ~ N(mu_X, sigma_n^2 I) at the training points) and an extra
-   diffusion (the paper shifts by (7) and names no noise). sigma_n ranks motions by
-   how unpredictable they are (0.02-0.03 on the default clips, 0.14 on a punch).
+   `ess_threshold * n_particles` (else the weights carry over), then the next frame's
+   predictive prior: a Gaussian around mu_X (7) of each particle, of variance
+   sigma_n^2 + process_noise^2 (the GPDM's learned dynamics noise, its prediction
+   x_t ~ N(mu_X, sigma_n^2 I) at the training points, plus an extra diffusion; the
+   paper shifts by (7) and names no noise; sigma_n ranks motions by how
+   unpredictable they are: 0.02-0.03 on the default clips, 0.14 on a punch), with
+   the particles drawn from it.
+
+Our addition to the paper (`propose`): a share `detection_fraction` of each frame's
+particles is drawn around f^-1(v) instead of from the dynamics, and the prior lets
+the pose jump, with probability `jump_probability` per frame, to where the dynamics
+carry the last frame's f^-1. Each particle is weighted by prior / proposal (the
+mixture densities, P x P Gaussians: a marginal particle filter), so the weighted
+particles stand for the posterior under that prior; the jump is what lets a cloud
+that has locked onto a wrong part of the motion hand over to the particles drawn at
+f^-1 when two consecutive detections agree and the cloud explains the hull far
+worse. With `detection_fraction = jump_probability = 0` it is the paper's filter
+(its weights in the marginal form).
 
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
-silhouettes, a subject out of view) leaves the weights and the orientation as they
-were and marks the track lost; the next good frame re-seeds the particles around
-f^-1 of its descriptor, with a full-circle orientation search. No NaN arises: weights
-live in log space and every ratio has a floor.
+silhouettes, a subject out of view) adds no likelihood, draws no particle around
+f^-1, keeps the orientation and marks the track lost; the next good frame re-seeds
+the particles around f^-1 of its descriptor, with a full-circle orientation search.
+No NaN arises: weights live in log space and every ratio has a floor.
 
 Gradients: the step is differentiable in the continuous parameters (nu, w, C^p,
 process noise, through reparameterised noise). The orientation is a discrete argmax
-and resampling picks indices; both are constants for the gradient (the resampled
-particles keep their pathwise gradient, the standard stop-gradient estimator).
+and resampling and the choice of the particles drawn around f^-1 pick indices; all
+are constants for the gradient (the resampled particles keep their pathwise
+gradient, the standard stop-gradient estimator).
 
 Methods (`Tracker.method`): "M1" direct detection (RVM descriptor -> joint angles),
 "M2" detection through the descriptor PCA, "M3" detection through f^-1 and the pose
@@ -87,7 +101,11 @@ class TrackerParams(NamedTuple):
     latent units squared), w_particle / w_input (reliability weights of (10)),
     penalty_const (C^p of (8), radius units / H), process_noise (latent std per
     frame, added to the GPDM's dynamics noise), ess_threshold (fraction of
-    n_particles), seed_spread (latent std of re-seeded particles)."""
+    n_particles), seed_spread (latent std of re-seeded particles and of the
+    detection proposal), detection_fraction (share of the particles drawn around
+    f^-1 of each frame's hull, in [0, 1]), jump_probability (prior probability per
+    frame that the pose leaves the dynamics for where they carry the last frame's
+    f^-1, in [0, 1])."""
 
     nu: jax.Array
     w_particle: jax.Array
@@ -96,6 +114,8 @@ class TrackerParams(NamedTuple):
     process_noise: jax.Array
     ess_threshold: jax.Array
     seed_spread: jax.Array
+    detection_fraction: jax.Array
+    jump_probability: jax.Array
 
 
 def default_params() -> TrackerParams:
@@ -103,7 +123,11 @@ def default_params() -> TrackerParams:
     f = lambda v: jnp.asarray(v, jnp.float32)
     return TrackerParams(nu=f(0.07), w_particle=f(1.0), w_input=f(10.0),
                          penalty_const=f(0.1), process_noise=f(0.05),
-                         ess_threshold=f(0.5), seed_spread=f(0.1))
+                         ess_threshold=f(0.5), seed_spread=f(0.1),
+                         detection_fraction=f(0.1), jump_probability=f(1e-4))
+
+
+_FRACTIONS = ("ess_threshold", "detection_fraction", "jump_probability")
 
 
 def parse_params(overrides: str) -> tuple[TrackerParams, dict]:
@@ -124,19 +148,34 @@ def parse_params(overrides: str) -> tuple[TrackerParams, dict]:
     if unknown:
         raise ValueError(f"unknown tracker parameters {sorted(unknown)}; the names are "
                          f"{', '.join(TrackerParams._fields)}")
+    for name, value in pairs.items():
+        if name in _FRACTIONS:
+            ok, need = 0 <= value <= 1, "lie in [0, 1]"
+        elif name == "process_noise":
+            ok, need = value >= 0, "be >= 0"
+        else:
+            ok, need = value > 0, "be positive"
+        if not ok:
+            raise ValueError(f"tracker parameter {name} must {need}, got {value}")
     params = default_params()._replace(
         **{k: jnp.asarray(v, jnp.float32) for k, v in pairs.items()})
     return params, pairs
 
 
 class TrackerState(NamedTuple):
-    """key; particles (P, d) latent points predicted for this frame; log_weights (P,)
-    normalised; theta_step () int32 index of the last orientation candidate; lost ()
-    bool: re-seed and search the full circle at the next good frame."""
+    """key; particles (P, d) latent points drawn for this frame from the predictive
+    prior, the Gaussian mixture sum_j w_j N(x; prior_means_j, prior_spread^2 I) with
+    prior_means (P, d), log-weights log_weights (P,) (normalised) and prior_spread ()
+    latent std; last_input (d,) f^-1 of the last usable hull; theta_step () int32
+    index of the last orientation candidate; lost () bool: re-seed and search the
+    full circle at the next good frame."""
 
     key: jax.Array
     particles: jax.Array
+    prior_means: jax.Array
     log_weights: jax.Array
+    prior_spread: jax.Array
+    last_input: jax.Array
     theta_step: jax.Array
     lost: jax.Array
 
@@ -267,7 +306,10 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
     d = tracker.model.latent_dim
     P = tracker.n_particles
     state = TrackerState(key=key, particles=jnp.zeros((P, d), jnp.float32),
+                         prior_means=jnp.zeros((P, d), jnp.float32),
                          log_weights=jnp.full(P, -jnp.log(P), jnp.float32),
+                         prior_spread=jnp.asarray(params.seed_spread, jnp.float32),
+                         last_input=jnp.zeros(d, jnp.float32),
                          theta_step=jnp.int32(0), lost=jnp.bool_(True))
     if first_silhouettes is None:
         return state
@@ -279,20 +321,69 @@ def _seed(tracker, params, state, silhouettes):
     V, valid, _ = _observe(tracker, silhouettes)
     step_idx = _choose_orientation(tracker, _training_scores(tracker, V), True, 0)
     key, sub = jax.random.split(state.key)
-    particles, _ = _seeded(tracker, params, sub, V[step_idx])
-    return state._replace(key=key, particles=jnp.where(valid, particles, state.particles),
-                          theta_step=jnp.where(valid, step_idx, state.theta_step),
-                          lost=~valid)
+    x_in, _ = rvm.predict(tracker.model.inverse_map, V[step_idx])
+    seeded = _seeded(state._replace(key=key), params, x_in,
+                     _around(params, sub, x_in, tracker.n_particles))
+    seeded = seeded._replace(last_input=x_in, theta_step=step_idx)
+    return jax.tree.map(lambda new, old: jnp.where(valid, new, old), seeded,
+                        state._replace(key=key))._replace(lost=~valid)
 
 
 _seed_jit = eqx.filter_jit(_seed)
 
 
-def _seeded(tracker, params, key, v):
-    """Particles (P, d) around f^-1(v), and f^-1(v) (d,)."""
-    x_in, _ = rvm.predict(tracker.model.inverse_map, v)
-    noise = jax.random.normal(key, (tracker.n_particles, x_in.shape[0]), x_in.dtype)
-    return x_in + params.seed_spread * noise, x_in
+def _around(params, key, x_in, n: int):
+    """n (n, d) latent points drawn from N(x_in, seed_spread^2 I), x_in (d,)."""
+    return x_in + params.seed_spread * jax.random.normal(key, (n, x_in.shape[0]), x_in.dtype)
+
+
+def _seeded(state, params, x_in, seeds):
+    """The state whose predictive prior is N(x_in, seed_spread^2 I), drawn as seeds (P, d)."""
+    P = seeds.shape[0]
+    return state._replace(particles=seeds, prior_means=jnp.broadcast_to(x_in, seeds.shape),
+                          log_weights=jnp.full(P, -jnp.log(P), seeds.dtype),
+                          prior_spread=jnp.asarray(params.seed_spread, seeds.dtype))
+
+
+def _log_gaussian(x, mean, spread):
+    """log N(x; mean, spread^2 I) of points (..., d) around mean (..., d), spread ()."""
+    d = x.shape[-1]
+    return (-0.5 * jnp.sum((x - mean) ** 2, -1) / spread**2
+            - d * jnp.log(spread) - 0.5 * d * jnp.log(2 * jnp.pi))
+
+
+def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in, valid):
+    """This frame's particles (P, d) and log p(x_i) - log q(x_i) (P,), given f^-1 of
+    the hull x_in (d,) and whether the hull is usable, valid () bool.
+
+    The proposal q draws each particle from the predictive prior of `state` (one of
+    its components, uniformly: the state's particles) or, with probability
+    detection_fraction (0 on an unusable frame), from N(x_in, seed_spread^2 I); when
+    the track is lost it draws them all there (a re-seed, whose prior is that
+    Gaussian). The prior p mixes the predictive prior with a jump, with probability
+    jump_probability, to where the dynamics carry the last frame's f^-1,
+    N(mu_X(last_input), (seed_spread^2 + prior_spread^2) I): the pose may leave the
+    cloud for two detections that agree. Without it, a particle drawn around x_in
+    far from a lost cloud would get no weight."""
+    P = state.particles.shape[0]
+    k_seed, k_detect = jax.random.split(key)
+    around_input = _around(params, k_seed, x_in, P)
+    prior = jax.tree.map(lambda new, old: jnp.where(state.lost & valid, new, old),
+                         _seeded(state, params, x_in, around_input), state)
+    detect = jnp.where(valid, params.detection_fraction, 0.0)
+    drawn = jax.random.uniform(k_detect, (P,)) < detect
+    particles = jnp.where(drawn[:, None], around_input, prior.particles)
+
+    log_n = _log_gaussian(particles[:, None], prior.prior_means[None], prior.prior_spread)
+    dynamics = jax.scipy.special.logsumexp(prior.log_weights[None] + log_n, axis=1)
+    uniform = jax.scipy.special.logsumexp(log_n, axis=1) - jnp.log(P)
+    eps = params.jump_probability
+    jump_spread = jnp.sqrt(params.seed_spread**2 + state.prior_spread**2)
+    jump = _log_gaussian(particles, gpdm.mu_X(model.gpdm, state.last_input), jump_spread)
+    log_p = jnp.logaddexp(jnp.log1p(-eps) + dynamics, jnp.log(eps) + jump)
+    log_q = jnp.logaddexp(jnp.log1p(-detect) + uniform,
+                          jnp.log(detect) + _log_gaussian(particles, x_in, params.seed_spread))
+    return particles, log_p - log_q
 
 
 def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouettes):
@@ -300,33 +391,30 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     once (`step_jit`), and `lax.scan` it over a sequence (`track`)."""
     model = tracker.model
     nb = model.config.descriptor.n_bins
+    P = tracker.n_particles
     V, valid, overflow = _observe(tracker, silhouettes)
     key, k_seed, k_resample, k_noise = jax.random.split(state.key, 4)
 
     c_of = lambda x, w: jnp.exp(-gpdm.sigma2_V(model.gpdm, x) / w)
+    f_of = lambda xs: jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(xs)
+    c_all = lambda xs: jax.vmap(lambda x: c_of(x, params.w_particle))(xs)
     # When lost, the orientation comes from the training descriptors and the particles
-    # are re-seeded around f^-1 of that view, so f(x_i) and c(x_i) are needed once.
-    use_training = state.lost | (tracker.method in ("M1", "M2", "M3"))
+    # are re-seeded around f^-1 of that view.
     train_step = _choose_orientation(tracker, _training_scores(tracker, V), state.lost,
                                      state.theta_step)
-    seeds, _ = _seeded(tracker, params, k_seed, V[train_step])
-    reseed = state.lost & valid
-    particles = jnp.where(reseed, seeds, state.particles)
-    P = tracker.n_particles
-    log_w = jnp.where(reseed, -jnp.log(P), state.log_weights)
     theta_step = train_step
-    if tracker.method in ("M4", "M5"):
-        f = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(particles)
-        c = jax.vmap(lambda x: c_of(x, params.w_particle))(particles)
-        if tracker.orientation == "particles":
-            scores = jax.vmap(lambda v: jnp.sum(c * jax.vmap(lambda g: _ncc(v, g))(f)))(V)
-            tracked_step = _choose_orientation(tracker, scores, state.lost, state.theta_step)
-            theta_step = jnp.where(use_training, train_step, tracked_step)
+    if tracker.method in ("M4", "M5") and tracker.orientation == "particles":
+        f, c = f_of(state.particles), c_all(state.particles)
+        scores = jax.vmap(lambda v: jnp.sum(c * jax.vmap(lambda g: _ncc(v, g))(f)))(V)
+        tracked_step = _choose_orientation(tracker, scores, state.lost, state.theta_step)
+        theta_step = jnp.where(state.lost, train_step, tracked_step)
     theta_step = jnp.where(valid, theta_step, state.theta_step)
     v = V[theta_step]
     x_in, _ = rvm.predict(model.inverse_map, v)
 
     if tracker.method in ("M4", "M5"):
+        particles, log_ratio = propose(model, params, state, k_seed, x_in, valid)
+        f, c = f_of(particles), c_all(particles)
         if tracker.method == "M5":
             c_in = c_of(x_in, params.w_input)
             r_vh, r_rv = v[nb:], f[:, nb:]
@@ -339,21 +427,27 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
                       + jnp.log(c + 1e-30) - jnp.log(penalty))
         else:
             loglik = -jnp.sum((x_in - particles) ** 2, 1) / params.nu + jnp.log(c + 1e-30)
-        log_w = jnp.where(valid, log_w + loglik, log_w)
+        log_w = log_ratio + jnp.where(valid, loglik, 0.0)
         log_w = log_w - jax.scipy.special.logsumexp(log_w)
         weights = jnp.exp(log_w)
         latent = weights @ particles
         angles = _pose_from_latent(model, latent)
         ess = 1.0 / jnp.sum(weights ** 2)
+        # Predict the next frame: resample when the effective sample size is low, then
+        # each particle's component is mu_X (7) of it, spread by the GPDM's dynamics
+        # noise plus process_noise.
         idx = _systematic_resample(k_resample, jax.lax.stop_gradient(log_w), P)
         do_resample = ess < params.ess_threshold * P
-        particles = jnp.where(do_resample, particles[idx], particles)
-        log_w = jnp.where(do_resample, -jnp.log(P), log_w)
-        noise = jax.random.normal(k_noise, particles.shape, particles.dtype)
+        ancestors = jnp.where(do_resample, idx, jnp.arange(P))
+        means = jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles[ancestors])
         spread = jnp.sqrt(params.process_noise**2 + gpdm.dynamics_noise(model.gpdm))
-        particles = jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles) + spread * noise
+        noise = jax.random.normal(k_noise, particles.shape, particles.dtype)
+        new_prior = state._replace(particles=means + spread * noise, prior_means=means,
+                                   log_weights=jnp.where(do_resample, -jnp.log(P), log_w),
+                                   prior_spread=spread.astype(particles.dtype))
     else:
         ess = jnp.float32(P)
+        new_prior = state
         if tracker.method == "M1":
             angles, _ = rvm.predict(model.direct_map, v)
             latent = x_in
@@ -365,8 +459,8 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
             angles, latent = _pose_from_latent(model, x_in), x_in
 
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
-    new_state = TrackerState(key=key, particles=particles, log_weights=log_w,
-                             theta_step=theta_step, lost=~valid)
+    new_state = new_prior._replace(key=key, last_input=jnp.where(valid, x_in, state.last_input),
+                                   theta_step=theta_step, lost=~valid)
     return new_state, Estimate(angles, latent, theta, valid, ess, overflow)
 
 

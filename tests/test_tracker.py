@@ -120,27 +120,111 @@ def test_parse_params_overrides_defaults_and_rejects_bad_pairs():
     assert float(params.nu) == pytest.approx(0.03)
     assert float(params.w_input) == float(tracker.default_params().w_input)
     assert tracker.parse_params("")[1] == {}
+    assert tracker.parse_params("process_noise=0")[1] == {"process_noise": 0.0}
     for bad, match in [("nu", "name=<finite number>"), ("nu=abc", "name=<finite number>"),
-                       ("nu=inf", "name=<finite number>"), ("speed=2", "unknown tracker")]:
+                       ("nu=inf", "name=<finite number>"), ("speed=2", "unknown tracker"),
+                       ("nu=0", "nu must be positive"), ("process_noise=-0.1", "be >= 0"),
+                       ("detection_fraction=1.5", r"detection_fraction must lie in \[0, 1\]"),
+                       ("jump_probability=-0.01", "jump_probability must lie in")]:
         with pytest.raises(ValueError, match=match):
             tracker.parse_params(bad)
 
 
 @pytest.mark.parametrize("extra", [0.0, 0.05])
 def test_particles_move_by_the_gpdm_dynamics_noise_plus_process_noise(extra, trained, test_seq):
-    """From particles all at one training latent point, the predicted particles scatter
-    around mu_X with the GPDM's learned dynamics noise variance plus process_noise^2."""
+    """From particles all at one training latent point, the next frame's predictive
+    prior is centred on mu_X with the GPDM's learned dynamics noise variance plus
+    process_noise^2, and its particles scatter so."""
     _, m, _ = trained
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
                               body_height=test_seq.subject.height, n_particles=512)
-    params = tracker.default_params()._replace(process_noise=jnp.float32(extra))
+    params = tracker.default_params()._replace(process_noise=jnp.float32(extra),
+                                               detection_fraction=jnp.float32(0.0))
     frame = test_seq.frame_silhouettes(0)
     x0 = m.gpdm.X[10]
     state = tracker.init(tr, params, jax.random.key(1), frame)
     state = state._replace(particles=jnp.broadcast_to(x0, state.particles.shape))
     new, est = tracker.step_jit(tr, params, state, jnp.asarray(frame))
     assert bool(est.valid)
-    moved = np.asarray(new.particles, np.float64) - np.asarray(gpdm.mu_X(m.gpdm, x0))
+    centre = np.asarray(gpdm.mu_X(m.gpdm, x0))
     expected = float(m.gpdm.dyn.kernel.noise()) + extra**2
+    np.testing.assert_allclose(np.asarray(new.prior_means), np.broadcast_to(centre, (512, 6)),
+                               atol=1e-5)
+    assert float(new.prior_spread) ** 2 == pytest.approx(expected, rel=1e-5)
+    moved = np.asarray(new.particles, np.float64) - centre
     assert np.abs(moved.mean(0)).max() < 4 * np.sqrt(expected / len(moved))
     assert np.var(moved) == pytest.approx(expected, rel=0.1)     # 3072 samples: +-2.6 %
+
+
+def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
+    """Weighted by exp(log p - log q), the proposed particles (a share drawn around
+    f^-1, broad enough to cover the jump target) estimate the prior's first two
+    moments in closed form: a mixture of the three-centre predictive prior (weight
+    1 - eps) and the jump target N(mu_X(last_input), (seed_spread^2 + spread^2) I)."""
+    _, m, _ = trained
+    P, d = 3000, m.latent_dim
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(3, d)).astype(np.float32)
+    comp = rng.integers(0, 3, P)
+    log_w = np.log(np.array([0.6, 0.3, 0.1])[comp])
+    log_w -= np.log(np.exp(log_w).sum())
+    spread, seed_spread = 0.2, 1.0
+    means = centres[comp]
+    last_input = m.train_latent[5]
+    state = tracker.TrackerState(
+        key=jax.random.key(0), particles=jnp.asarray(means + spread * rng.normal(size=(P, d))),
+        prior_means=jnp.asarray(means), log_weights=jnp.asarray(log_w, jnp.float32),
+        prior_spread=jnp.float32(spread), last_input=last_input, theta_step=jnp.int32(0),
+        lost=jnp.bool_(False))
+    eps, share = 0.2, 0.3
+    params = tracker.default_params()._replace(jump_probability=jnp.float32(eps),
+                                               detection_fraction=jnp.float32(share),
+                                               seed_spread=jnp.float32(seed_spread))
+    target = np.asarray(gpdm.mu_X(m.gpdm, last_input), np.float64)
+    x_in = jnp.asarray(target + 0.1, jnp.float32)
+    x, log_ratio = tracker.propose(m, params, state, jax.random.key(3), x_in, jnp.bool_(True))
+    drawn = np.any(np.asarray(x) != np.asarray(state.particles), axis=1)
+    assert 0.27 < drawn.mean() < 0.33                   # 3000 draws: +-0.025 at 3 sigma
+    x, w = np.asarray(x, np.float64), np.exp(np.asarray(log_ratio, np.float64))
+    w /= w.sum()
+    jump_var = seed_spread**2 + spread**2
+    truth = (1 - eps) * (np.exp(log_w) @ means) + eps * target
+    second = ((1 - eps) * (np.exp(log_w) @ (means**2 + spread**2))
+              + eps * (target**2 + jump_var))
+    ess = 1 / np.sum(w**2)
+    for estimate, expected, var in [(w @ x, truth, second - truth**2),
+                                    (w @ x**2, second, 2 * second**2)]:
+        tol = 5 * np.sqrt(var / ess)
+        assert np.all(np.abs(estimate - expected) < tol), (estimate, expected, tol)
+
+
+def test_a_cloud_locked_far_off_is_recovered_by_the_detection_proposal(trained, test_seq):
+    """Particles moved to the training latent point farthest from the track (~3 latent
+    units) are back near f^-1 of the hulls at the next frame with the proposal and
+    the jump prior; without them the cloud has to travel there (~5 frames)."""
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M4",
+                              body_height=test_seq.subject.height, n_particles=128)
+    frames = [jnp.asarray(test_seq.frame_silhouettes(t)) for t in range(test_seq.n_frames)]
+    detect = tracker.with_method(tr, "M3")
+
+    def distance_to_detection(params):
+        state = tracker.init(tr, params, jax.random.key(0), frames[0])
+        for f in frames[:8]:
+            state, est = tracker.step_jit(tr, params, state, f)
+        X = m.train_latent
+        far = X[jnp.argmax(jnp.sum((X - est.latent) ** 2, 1))]
+        state = state._replace(particles=jnp.broadcast_to(far, state.particles.shape),
+                               prior_means=jnp.broadcast_to(far, state.particles.shape))
+        dist = []
+        for f in frames[8:]:
+            state, est = tracker.step_jit(tr, params, state, f)
+            x_in = tracker.step_jit(detect, params, state, f)[1].latent
+            dist.append(float(jnp.linalg.norm(est.latent - x_in)))
+        return np.array(dist)
+
+    base = tracker.default_params()
+    plain = distance_to_detection(base._replace(detection_fraction=jnp.float32(0.0),
+                                                jump_probability=jnp.float32(0.0)))
+    mixed = distance_to_detection(base)
+    assert mixed[:3].max() < 0.5 * plain[:3].min(), (mixed, plain)
