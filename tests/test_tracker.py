@@ -90,6 +90,27 @@ def test_step_gradient_in_hyperparameters_matches_finite_differences(trained, te
     check_grads(loss, args, order=1, modes=("rev",), eps=1e-2, atol=0.05, rtol=0.05)
 
 
+def test_gradient_through_an_empty_frame_is_finite(trained, test_seq):
+    """An empty frame (no likelihood, no particle drawn around f^-1: log(0) terms in
+    the proposal's density) leaves the hyperparameter gradient finite."""
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                              body_height=test_seq.subject.height, n_particles=32)
+    base = tracker.default_params()
+    packed = np.array(test_seq.packed_silhouettes[:5])
+    packed[2] = 0
+    state = tracker.init(tr, base, jax.random.key(0), test_seq.frame_silhouettes(0))
+    truth = jnp.asarray(test_seq.joint_angles[:5])
+
+    def loss(log_nu, log_noise):
+        p = base._replace(nu=jnp.exp(log_nu), process_noise=jnp.exp(log_noise))
+        _, est = tracker.track(tr, p, state, jnp.asarray(packed))
+        return jnp.mean((est.joint_angles - truth) ** 2)
+
+    g = jax.grad(loss, argnums=(0, 1))(jnp.log(base.nu), jnp.log(base.process_noise))
+    assert all(np.isfinite(float(x)) for x in g) and any(abs(float(x)) > 0 for x in g)
+
+
 def test_bad_tracker_settings_are_rejected(trained, test_seq):
     _, m, _ = trained
     with pytest.raises(ValueError, match="method"):
