@@ -378,8 +378,8 @@ def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in,
     dynamics = jax.scipy.special.logsumexp(prior.log_weights[None] + log_n, axis=1)
     uniform = jax.scipy.special.logsumexp(log_n, axis=1) - jnp.log(P)
     eps = params.jump_probability
-    jump_spread = jnp.sqrt(params.seed_spread**2 + state.prior_spread**2)
-    jump = _log_gaussian(particles, gpdm.mu_X(model.gpdm, state.last_input), jump_spread)
+    jump_spread = jnp.sqrt(params.seed_spread**2 + prior.prior_spread**2)
+    jump = _log_gaussian(particles, gpdm.mu_X(model.gpdm, prior.last_input), jump_spread)
     log_p = jnp.logaddexp(jnp.log1p(-eps) + dynamics, jnp.log(eps) + jump)
     log_q = jnp.logaddexp(jnp.log1p(-detect) + uniform,
                           jnp.log(detect) + _log_gaussian(particles, x_in, params.seed_spread))
