@@ -215,11 +215,13 @@ def run(args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     params = args.tracker_params
     # Tracks are cached under a tag of what they depend on: the model file, and for
-    # M4/M5 the particles and the hyperparameters (the detection methods use neither).
+    # M4/M5 the particles and the hyperparameters' values (the detection methods use
+    # neither).
+    values = {k: float(v) for k, v in params._asdict().items()}
     def tag_of(meth, model_digest):
         return hashlib.sha1(json.dumps(
             [args.seed, args.frames, model_digest]
-            + ([args.params, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
+            + ([values, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
             sort_keys=True).encode()).hexdigest()[:8]
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
                          "first_subject": args.first_subject, "frames": args.frames,

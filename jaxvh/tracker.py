@@ -15,7 +15,8 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
    (`orientation="particles"`; it drifts: see the README's Table 1 notes);
 4. v = v^theta-hat;
 5. per particle: carving (9) of v's radius half where r_rv < r_vh, penalty (8), and
-   f^-1 of each carved descriptor; c(f^-1(v)) of the input with w_input;
+   f^-1 of each carved descriptor (`visual_hull_constraint`); c(f^-1(v)) of the
+   input with w_input;
 6. log-likelihoods -|x_i^theta - x_i|^2 / nu + log c(x_i) - log P_i, plus the log
    importance ratio prior / proposal of each particle (below);
 7. the weighted mean of the particles -> RVM -> pose latent -> PCA inverse -> angles;
@@ -119,9 +120,13 @@ class TrackerParams(NamedTuple):
 
 
 def default_params() -> TrackerParams:
-    """The paper's values (nu = 0.07, w = 1 and 10) and ours for the rest."""
+    """The paper's nu = 0.07 and w_particle = 1, and ours for the rest. w_input = 0.1,
+    not the paper's 10: sigma_V^2 of our unit-variance observation kernel lies in
+    [0, 1], so with w = 10 the carving (9) could move r_vh by at most 1 - e^-0.1 =
+    9.5 % of the gap (0.15 % at f^-1 of the studio's hulls) and did nothing; 0.1 was
+    chosen on validation subjects (see the README's Table 1 notes)."""
     f = lambda v: jnp.asarray(v, jnp.float32)
-    return TrackerParams(nu=f(0.07), w_particle=f(1.0), w_input=f(10.0),
+    return TrackerParams(nu=f(0.07), w_particle=f(1.0), w_input=f(0.1),
                          penalty_const=f(0.1), process_noise=f(0.05),
                          ess_threshold=f(0.5), seed_spread=f(0.1),
                          detection_fraction=f(0.1), jump_probability=f(1e-4))
@@ -352,6 +357,24 @@ def _log_gaussian(x, mean, spread):
             - d * jnp.log(spread) - 0.5 * d * jnp.log(2 * jnp.pi))
 
 
+def visual_hull_constraint(v, f, c, c_in, penalty_const):
+    """The visual hull constraint, (8) and (9), of the hull's descriptor v (D,) against
+    the particles' descriptors f (P, D) (each [counts, mean radii], radius half
+    last), with their reliabilities c (P,) and that of the input c_in ().
+
+    Returns the carved descriptors (P, D): in each bin where the particle's radius
+    r_rv lies inside the hull's r_vh, r_vh moves towards r_rv by the share
+    (1 - c_in) c_i of the gap (9), counts and the other bins unchanged; and the
+    penalties (P,) sum_b max(r_rv - r_vh, 0) + C^p (8), in radius units.
+    """
+    nb = v.shape[0] // 2
+    r_vh, r_rv = v[nb:], f[:, nb:]
+    shrink = (r_vh - r_rv) * (1 - c_in) * c[:, None]
+    carved = jnp.where(r_rv < r_vh, r_vh - shrink, r_vh)
+    penalty = jnp.sum(jnp.maximum(r_rv - r_vh, 0), axis=1) + penalty_const
+    return jnp.concatenate([jnp.broadcast_to(v[:nb], carved.shape), carved], 1), penalty
+
+
 def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in, valid):
     """This frame's particles (P, d) and log p(x_i) - log q(x_i) (P,), given f^-1 of
     the hull x_in (d,) and whether the hull is usable, valid () bool.
@@ -390,7 +413,6 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     """One frame: (C, H, W) bool silhouettes -> (new state, Estimate). Pure; jit it
     once (`step_jit`), and `lax.scan` it over a sequence (`track`)."""
     model = tracker.model
-    nb = model.config.descriptor.n_bins
     P = tracker.n_particles
     V, valid, overflow = _observe(tracker, silhouettes)
     key, k_seed, k_resample, k_noise = jax.random.split(state.key, 4)
@@ -416,12 +438,8 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         particles, log_ratio = propose(model, params, state, k_seed, x_in, valid)
         f, c = f_of(particles), c_all(particles)
         if tracker.method == "M5":
-            c_in = c_of(x_in, params.w_input)
-            r_vh, r_rv = v[nb:], f[:, nb:]
-            shrink = (r_vh - r_rv) * (1 - c_in) * c[:, None]
-            carved = jnp.where(r_rv < r_vh, r_vh - shrink, r_vh)                 # (9)
-            penalty = jnp.sum(jnp.maximum(r_rv - r_vh, 0), axis=1) + params.penalty_const  # (8)
-            v_carved = jnp.concatenate([jnp.broadcast_to(v[:nb], carved.shape), carved], 1)
+            v_carved, penalty = visual_hull_constraint(v, f, c, c_of(x_in, params.w_input),
+                                                       params.penalty_const)
             x_theta, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
             loglik = (-jnp.sum((x_theta - particles) ** 2, 1) / params.nu
                       + jnp.log(c + 1e-30) - jnp.log(penalty))

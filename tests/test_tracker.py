@@ -249,3 +249,17 @@ def test_a_cloud_locked_far_off_is_recovered_by_the_detection_proposal(trained, 
                                                 jump_probability=jnp.float32(0.0)))
     mixed = distance_to_detection(base)
     assert mixed[:3].max() < 0.5 * plain[:3].min(), (mixed, plain)
+
+
+def test_visual_hull_constraint_carves_and_penalises_as_equations_8_and_9():
+    # Two bins: counts [3, 4], hull radii [0.30, 0.10]. The particle's volume lies
+    # inside the hull in bin 0 (0.20 < 0.30: a phantom to carve) and outside it in
+    # bin 1 (0.15 > 0.10: penalised by 0.05).
+    v = jnp.array([3.0, 4.0, 0.30, 0.10])
+    f = jnp.array([[9.0, 9.0, 0.20, 0.15]])
+    for c, c_in, carved_r0 in ((1.0, 0.0, 0.20),           # full carving onto r_rv
+                               (1.0, 1.0, 0.30),           # a reliable input: none
+                               (0.5, 0.5, 0.30 - 0.10 * 0.25)):
+        carved, penalty = tracker.visual_hull_constraint(v, f, jnp.array([c]), c_in, 0.1)
+        np.testing.assert_allclose(carved[0], [3.0, 4.0, carved_r0, 0.10], rtol=1e-6)
+        np.testing.assert_allclose(penalty, [0.05 + 0.1], rtol=1e-6)
