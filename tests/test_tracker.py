@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxvh import gpdm, synth, tracker
+from jaxvh import gpdm, rvm, synth, tracker
 
 
 @pytest.fixture(scope="module")
@@ -263,3 +263,23 @@ def test_visual_hull_constraint_carves_and_penalises_as_equations_8_and_9():
         carved, penalty = tracker.visual_hull_constraint(v, f, jnp.array([c]), c_in, 0.1)
         np.testing.assert_allclose(carved[0], [3.0, 4.0, carved_r0, 0.10], rtol=1e-6)
         np.testing.assert_allclose(penalty, [0.05 + 0.1], rtol=1e-6)
+
+
+def test_the_default_carving_share_is_substantial_where_the_papers_w_is_inert(trained, test_seq):
+    # (9) moves r_vh by (1 - c(f^-1(v))) c(x_i) of the gap. sigma_V^2 of our
+    # unit-variance kernel lies in [0, 1], so the paper's w = 10 caps that share at
+    # 1 - e^-0.1; the default w_input must carve a test subject's hull for real.
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=test_seq.subject.height)
+    w_default = float(tracker.default_params().w_input)
+    shares = {w_default: [], 10.0: []}
+    for t in range(0, test_seq.n_frames, 4):
+        V, valid, _ = tracker._observe(tr, jnp.asarray(test_seq.frame_silhouettes(t)))
+        k = tracker._choose_orientation(tr, tracker._training_scores(tr, V), True, 0)
+        x_in, _ = rvm.predict(m.inverse_map, V[k])
+        s2 = float(gpdm.sigma2_V(m.gpdm, x_in))
+        assert valid and 0.0 <= s2 <= 1.0
+        for w, share in shares.items():
+            share.append(1 - np.exp(-s2 / w))
+    assert np.median(shares[w_default]) > 0.1, shares
+    assert max(shares[10.0]) < 1 - np.exp(-0.1) and np.median(shares[10.0]) < 0.02, shares
