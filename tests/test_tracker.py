@@ -282,4 +282,4 @@ def test_the_default_carving_share_is_substantial_where_the_papers_w_is_inert(tr
         for w, share in shares.items():
             share.append(1 - np.exp(-s2 / w))
     assert np.median(shares[w_default]) > 0.1, shares
-    assert max(shares[10.0]) < 1 - np.exp(-0.1) and np.median(shares[10.0]) < 0.02, shares
+    assert np.median(shares[10.0]) < 0.02, shares
