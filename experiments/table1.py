@@ -1,12 +1,12 @@
 """The paper's Table 1 on the synthetic studio: RMS joint-angle errors of M1-M5.
 
     python experiments/table1.py [--clips dance=dance_a,exercise=jump,walking=walk]
-        [--subjects 5] [--frames 300] [--seed 0] [--out table1] [--methods M1,...,M5]
+        [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--out table1] [--methods M1,...,M5]
         [--cameras 8,4] [--particles 256] [--params process_noise=0.2,...]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
-the training sequence (subject 0, `--frames` frames, 8 cameras) trains one model
+the training sequence (subject 0, `--train-frames` frames, 8 cameras) trains one model
 (cached in OUT/models/), then every test subject 1..S (same seed) is rendered once
 with 8 cameras (the 4-camera setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`)
 and tracked with every method and camera count (tracks cached in OUT/tracks/, so
@@ -65,7 +65,9 @@ def parse_args(argv):
     ap.add_argument("--subjects", type=int, default=5, help="test subjects 1..S")
     ap.add_argument("--first-subject", type=int, default=1,
                     help="subjects FIRST..FIRST+S-1 (e.g. 6 for validation subjects)")
-    ap.add_argument("--frames", type=int, default=300, help="frames of every sequence")
+    ap.add_argument("--frames", type=int, default=300, help="frames of every test sequence")
+    ap.add_argument("--train-frames", type=int, default=300,
+                    help="frames of the training sequence (the paper's 300)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--filter-seed", type=int, default=None,
                     help="seed of the particle filters' random numbers (default: --seed); "
@@ -88,8 +90,10 @@ def parse_args(argv):
         ap.error(f"--methods must name some of {', '.join(tracker.METHODS)}; got {bad}")
     if not a.cameras or any(c not in synth.CAMERAS for c in a.cameras):
         ap.error(f"--cameras must be some of {synth.CAMERAS}")
-    if a.subjects < 1 or a.first_subject < 1 or a.frames < 2 or a.particles < 1 or a.diagnose_every < 0:
-        ap.error("--subjects, --particles >= 1, --frames >= 2, --diagnose-every >= 0")
+    if (a.subjects < 1 or a.first_subject < 1 or a.frames < 2 or a.train_frames < 2
+            or a.particles < 1 or a.diagnose_every < 0):
+        ap.error("--subjects, --particles >= 1, --frames, --train-frames >= 2, "
+                 "--diagnose-every >= 0")
     if a.filter_seed is None:
         a.filter_seed = a.seed
     try:
@@ -225,6 +229,7 @@ def run(args) -> dict:
             sort_keys=True).encode()).hexdigest()[:8]
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
                          "first_subject": args.first_subject, "frames": args.frames,
+                         "train_frames": args.train_frames,
                          "seed": args.seed, "filter_seed": args.filter_seed,
                          "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles,
@@ -241,8 +246,8 @@ def run(args) -> dict:
     start_all = time.perf_counter()
     for motion, clip in args.clips.items():
         clothing = "tight" if motion in TIGHT else "loose"
-        m, summary, model_digest = trained_model(out, motion, clip, clothing, args.frames,
-                                                 args.seed)
+        m, summary, model_digest = trained_model(out, motion, clip, clothing,
+                                                 args.train_frames, args.seed)
         result["training"][motion] = summary
         base = {}
         for c in args.cameras:
@@ -331,7 +336,8 @@ def markdown(result: dict) -> str:
     motions = list(result["rms_deg"])
     first, last = cfg["first_subject"], cfg["first_subject"] + cfg["subjects"] - 1
     lines = ["# Table 1 on the studio: RMS joint-angle error (degrees), ours (paper)", "",
-             f"Subjects {first}..{last} x {cfg['frames']} frames per motion, seed "
+             f"Subjects {first}..{last} x {cfg['frames']} frames per motion (training "
+             f"subject 0 x {cfg.get('train_frames', cfg['frames'])} frames), seed "
              f"{cfg['seed']} (particle filters: {cfg.get('filter_seed', cfg['seed'])}), "
              f"{cfg['particles']} particles; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
@@ -415,7 +421,7 @@ def figure7(traces, args, out, path):
     latent) and the M5 track (paper Fig. 7), for subjects 1 and 2 of the dance."""
     motion = _dance(args)
     clothing = "tight" if motion in TIGHT else "loose"
-    m = model.load(out / "models" / f"{motion}-{args.clips[motion]}-{clothing}-f{args.frames}"
+    m = model.load(out / "models" / f"{motion}-{args.clips[motion]}-{clothing}-f{args.train_frames}"
                    f"-seed{args.seed}.npz")
     X = np.asarray(m.train_latent)
     c = args.cameras[0]
