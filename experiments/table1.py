@@ -1,14 +1,15 @@
 """The paper's Table 1 on the synthetic studio: RMS joint-angle errors of M1-M5.
 
     python experiments/table1.py [--clips dance=dance_a,exercise=jump,walking=walk]
-        [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--out table1] [--methods M1,...,M5]
-        [--cameras 8,4] [--particles 256] [--params process_noise=0.2,...]
+        [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--out table1]
+        [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--params process_noise=0.2,...]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
 the training sequence (subject 0, `--train-frames` frames, 8 cameras) trains one model
 (cached in OUT/models/), then every test subject 1..S (same seed) is rendered once
-with 8 cameras (the 4-camera setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`)
+with 8 cameras (the 4-camera setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`; a
+count that does not divide 8, e.g. `--cameras 6`, is rendered on its own ring)
 and tracked with every method and camera count (tracks cached in OUT/tracks/, so
 an interrupted run resumes; delete them to recompute). Errors are means over the
 subjects of each sequence's RMS (and geodesic) error.
@@ -44,7 +45,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxvh import carve, descriptor, evaluate, model, pca, rvm, synth, tracker
-from jaxvh.cameras import FOUR_OF_EIGHT, studio_rig
+from jaxvh.cameras import evenly_spaced
 
 METHOD_NAMES = {"M1": "Direct detection", "M2": "D with PCA", "M3": "D with GPDM",
                 "M4": "T with GPDM", "M5": "Proposed method"}
@@ -88,8 +89,8 @@ def parse_args(argv):
     bad = [m for m in a.methods if m not in tracker.METHODS]
     if bad or not a.methods:
         ap.error(f"--methods must name some of {', '.join(tracker.METHODS)}; got {bad}")
-    if not a.cameras or any(c not in synth.CAMERAS for c in a.cameras):
-        ap.error(f"--cameras must be some of {synth.CAMERAS}")
+    if not a.cameras or any(c < 1 for c in a.cameras):
+        ap.error(f"--cameras must be positive camera counts, got {a.cameras}")
     if (a.subjects < 1 or a.first_subject < 1 or a.frames < 2 or a.train_frames < 2
             or a.particles < 1 or a.diagnose_every < 0):
         ap.error("--subjects, --particles >= 1, --frames, --train-frames >= 2, "
@@ -129,6 +130,18 @@ def _digest(path: Path) -> str:
     return hashlib.sha1(path.read_bytes()).hexdigest()[:8]
 
 
+def test_views(clip: str, clothing: str, frames: int, subject: int, seed: int,
+               cameras: list[int]) -> dict:
+    """Test subject `subject` seen by each camera count: {cameras: Sequence}. Counts that
+    divide 8 share one 8-camera rendering (its evenly spaced subsets, `camera_subset`);
+    any other count is rendered on its own ring (`synth.studio_cameras`)."""
+    eight = (synth.generate(clip, clothing, 8, frames, subject, seed)
+             if any(8 % c == 0 for c in cameras) else None)
+    return {c: (evaluate.camera_subset(eight, evenly_spaced(8, c)) if 8 % c == 0
+                else synth.generate(clip, clothing, c, frames, subject, seed))
+            for c in cameras}
+
+
 def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
     """evaluate.run_sequence, cached in OUT/tracks/TAG.npz."""
     path = out / "tracks" / f"{tag}.npz"
@@ -159,8 +172,9 @@ def _nearest(X, ref):
     return np.sqrt(((X[:, None] - ref[None]) ** 2).sum(-1).min(1))
 
 
-def diagnose(m: model.Model, seq, plans: dict, every: int) -> dict:
-    """Oracle-input diagnostics on frames 0, every, 2 every, ... of an 8-camera sequence.
+def diagnose(m: model.Model, views: dict, plans: dict, every: int) -> dict:
+    """Oracle-input diagnostics on frames 0, every, 2 every, ... of a test sequence,
+    views {cameras: Sequence} (`test_views`) with their carving plans {cameras: plan}.
 
     Per camera count: phantom ratio (hull / refined voxels), and for descriptors of
     the refined volume and of the hull, both at the TRUE heading: f^-1's distance to
@@ -168,24 +182,24 @@ def diagnose(m: model.Model, seq, plans: dict, every: int) -> dict:
     fed them. Returns the means, the training set's own f^-1 gap for scale, and the
     RMS error of the true poses projected on the pose PCA (the floor of M2-M5).
     """
+    seq = next(iter(views.values()))
     frames = range(0, seq.n_frames, every)
     H = float(seq.subject.height)
     theta = -model.heading(seq.root_rotation)
     true = seq.joint_angles[list(frames)]
     X_train = np.asarray(m.train_latent)
-    refined_V, refined_n, hull_V, hull_n = [], [], {c: [] for c in plans}, {c: [] for c in plans}
+    refined_V, refined_n, hull_V, hull_n = [], [], {c: [] for c in views}, {c: [] for c in views}
     for t in tqdm(frames, desc="diagnose", leave=False):
         vol = seq.refined_volume(t)
         refined_n.append(vol.sum())
         refined_V.append(model.volume_descriptor(seq.grid, vol, H, theta[t],
                                                  m.config.descriptor))
-        sil = seq.frame_silhouettes(t)
-        for c, p in plans.items():
-            s = jnp.asarray(sil if c == 8 else sil[list(FOUR_OF_EIGHT)])
-            d, hull, _ = _hull_descriptor(p, s, jnp.float32(H), jnp.asarray([theta[t]], jnp.float32),
+        for c, view in views.items():
+            d, hull, _ = _hull_descriptor(plans[c], jnp.asarray(view.frame_silhouettes(t)),
+                                          jnp.float32(H), jnp.asarray([theta[t]], jnp.float32),
                                           config=m.config.descriptor)
             hull_V[c].append(np.asarray(d[0]))
-            hull_n[c].append(int(_dense_count(p, hull)))
+            hull_n[c].append(int(_dense_count(plans[c], hull)))
     train_X, _, _ = _detect(m, np.asarray(m.train_descriptors))
     spacing = np.sqrt(np.sort(((X_train[:, None] - X_train[None]) ** 2).sum(-1), 1)[:, 1])
     X, A3, A1 = _detect(m, np.stack(refined_V))
@@ -198,7 +212,7 @@ def diagnose(m: model.Model, seq, plans: dict, every: int) -> dict:
            "refined": {"fInv_gap": float(np.median(_nearest(X, X_train))),
                        "rms_M3_chain": evaluate.rms_deg(A3, true),
                        "rms_M1": evaluate.rms_deg(A1, true)}}
-    for c in plans:
+    for c in views:
         X, A3, A1 = _detect(m, np.stack(hull_V[c]))
         out[str(c)] = {"phantom_ratio": float(np.mean(np.array(hull_n[c]) / np.array(refined_n))),
                        "fInv_gap": float(np.median(_nearest(X, X_train))),
@@ -252,9 +266,8 @@ def run(args) -> dict:
         base = {}
         for c in args.cameras:
             if c not in plans:
-                rig = studio_rig(8) if c == 8 else studio_rig(8).subset(FOUR_OF_EIGHT)
                 grid = carve.studio_grid(0.01, synth.GRID_SIZE)
-                plans[c] = tracker.make_tracker(m, rig, grid).plan
+                plans[c] = tracker.make_tracker(m, synth.studio_cameras(c), grid).plan
             base[c] = tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
                                       n_particles=args.particles)
         per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
@@ -269,16 +282,14 @@ def run(args) -> dict:
             diag_path = out / "tracks" / (f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-"
                                           f"{args.diagnose_every}-{model_digest}.json")
             cached = all((out / "tracks" / f"{t}.npz").is_file() for t in tags.values())
-            seq = None
+            views = None
             if not cached or (args.diagnose_every and not diag_path.is_file()):
-                seq = synth.generate(clip, clothing, 8, args.frames, s, args.seed)
-            views = {c: (seq if c == 8 else evaluate.camera_subset(seq)) if seq else None
-                     for c in args.cameras}
+                views = test_views(clip, clothing, args.frames, s, args.seed, args.cameras)
             key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
             for (c, meth), tag in tags.items():
-                height = views[c].subject.height if seq else 1.0   # unused when cached
+                height = views[c].subject.height if views else 1.0   # unused when cached
                 tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height))
-                res = track_cached(out, tag, tr, params, key, views[c])
+                res = track_cached(out, tag, tr, params, key, views[c] if views else None)
                 traces[motion, c, s, meth] = res
                 per[str(c)][meth].append({
                     "rms_deg": float(np.sqrt(np.mean(res["rms_deg"] ** 2))),
@@ -291,7 +302,7 @@ def run(args) -> dict:
                 timing[str(c)][meth]["first_frame_s"].append(float(res["step_s"][0]))
             if args.diagnose_every:
                 if not diag_path.is_file():
-                    d = diagnose(m, seq, {c: plans[c] for c in args.cameras}, args.diagnose_every)
+                    d = diagnose(m, views, plans, args.diagnose_every)
                     diag_path.write_text(json.dumps(d))
                 diags.append(json.loads(diag_path.read_text()))
         for key_, table in (("rms_deg", "rms_deg"), ("geodesic_deg", "geodesic_deg"),
@@ -353,7 +364,7 @@ def markdown(result: dict) -> str:
                 cells = []
                 for mo in motions:
                     cell = fmt.format(values[mo][c][meth])
-                    if paper and mo in PAPER_MOTIONS:
+                    if paper and mo in PAPER_MOTIONS and c in paper:
                         cell += f" ({paper[c][meth][PAPER_MOTIONS.index(mo)]:.2f})"
                     cells.append(cell)
                 rows.append(f"| {meth}. {METHOD_NAMES[meth]} | " + " | ".join(cells) + " |")

@@ -161,8 +161,16 @@ def studio_rig(n_cameras: int = 8, *, width: int = 1024, height: int = 768,
                     width=width, height=height)
 
 
-FOUR_OF_EIGHT = (0, 2, 4, 6)
-"""Indices of the paper's 4-camera setting within the 8-camera studio rig."""
+def evenly_spaced(n_cameras: int, n: int) -> tuple[int, ...]:
+    """Indices of n of a ring of n_cameras, evenly spaced: every (n_cameras / n)-th from 0."""
+    if int(n) != n or n < 1 or n_cameras % n:
+        raise ValueError(f"{n} cameras are not an evenly spaced subset of {n_cameras}: "
+                         f"the count must divide {n_cameras}")
+    return tuple(range(0, n_cameras, n_cameras // int(n)))
+
+
+FOUR_OF_EIGHT = evenly_spaced(8, 4)
+"""Indices of the paper's 4-camera setting within the 8-camera studio rig: (0, 2, 4, 6)."""
 
 
 def _rig_arrays(rig: Rig) -> dict:

@@ -20,15 +20,15 @@ def main() -> None:
 def demo(
     out: Path = typer.Option(Path("jaxvh-demo"), help="folder for the figures and results"),
     motion: str = typer.Option("dance_a", help="the motion clip (a DeepMimic name or path)"),
-    cameras: int = typer.Option(8, help="8, or 4 for the paper's 4-camera subset"),
+    cameras: int = typer.Option(8, help="studio cameras on the ring (8; 4: the paper's subset)"),
     quick: bool = typer.Option(False, help="tiny sizes (a smoke test, as CI runs it)"),
     seed: int = typer.Option(0, help="seed of the subjects and the particle filter"),
 ) -> None:
     """Render a dance in a skirt, train, track with M1-M5, print errors and fps, save figures."""
     from jaxvh import demo as demo_run
 
-    if cameras not in (4, 8):
-        raise typer.BadParameter("--cameras must be 8 or 4")
+    if cameras < 1:
+        raise typer.BadParameter(f"--cameras must be a positive count, got {cameras}")
     sizes = (dict(train_frames=40, test_frames=12, gpdm_steps=40, particles=64) if quick
              else dict(train_frames=300, test_frames=150, gpdm_steps=200, particles=256))
     result = demo_run.run(out, motion=motion, cameras=cameras, seed=seed, **sizes)
@@ -49,7 +49,7 @@ def synth(
     motion: str = typer.Option("dance_a", help="a DeepMimic clip name (e.g. dance_a, walk, "
                                               "jump) or the path of a clip file"),
     clothing: str = typer.Option("loose", help="tight or loose (a skirt)"),
-    cameras: int = typer.Option(8, help="8, or 4 for the paper's 4-camera subset"),
+    cameras: int = typer.Option(8, help="studio cameras on the ring (8; 4: the paper's subset)"),
     frames: int = typer.Option(300, help="frames at 30 fps"),
     subject: int = typer.Option(0, help="subject index (0 = the training subject)"),
     seed: int = typer.Option(0, help="seed of the subjects' body, clothing and playback"),
@@ -60,8 +60,8 @@ def synth(
 
     if clothing not in ("tight", "loose"):
         raise typer.BadParameter("--clothing must be tight or loose")
-    if cameras not in (4, 8):
-        raise typer.BadParameter("--cameras must be 8 or 4")
+    if cameras < 1:
+        raise typer.BadParameter(f"--cameras must be a positive count, got {cameras}")
     summary = studio.synth_command(motion, clothing, cameras, frames, subject, seed, out)
     typer.echo(f"{summary['frames']} frames x {summary['cameras']} cameras of "
                f"{summary['motion']} ({summary['clothing']}) in {summary['seconds']:.1f} s "
@@ -99,8 +99,8 @@ def track(
     sequence: Path = typer.Argument(..., help="a sequence written by `jaxvh synth`"),
     model_file: Path = typer.Option(..., "--model", help="a model written by `jaxvh train`"),
     method: str = typer.Option("M5", help="M1 ... M5 (see README)"),
-    cameras: int = typer.Option(0, help="4: track with the paper's 4-camera subset "
-                                        "(0: every camera of the sequence)"),
+    cameras: int = typer.Option(0, help="track with N evenly spaced cameras of the sequence's "
+                                        "(4 of 8: the paper's subset; 0: all of them)"),
     particles: int = typer.Option(256, help="particles (M4, M5)"),
     body_height: float = typer.Option(0.0, help="subject height m (0: estimate it from "
                                                 "the visual hulls of the first frames)"),
@@ -115,17 +115,18 @@ def track(
 
     from jaxvh import evaluate, model, tracker
     from jaxvh import synth as studio
+    from jaxvh.cameras import evenly_spaced
 
     try:
         tracker_params, _ = tracker.parse_params(params)
     except ValueError as err:
         raise typer.BadParameter(str(err), param_hint="--params") from None
     seq = studio.load(sequence)
-    if cameras == 4:
-        seq = evaluate.camera_subset(seq)
-    elif cameras not in (0, seq.rig.n_cameras):
-        raise typer.BadParameter(f"--cameras must be 0 or 4 for this {seq.rig.n_cameras}-camera "
-                                 "sequence")
+    if cameras:
+        try:
+            seq = evaluate.camera_subset(seq, evenly_spaced(seq.rig.n_cameras, cameras))
+        except ValueError as err:
+            raise typer.BadParameter(str(err), param_hint="--cameras") from None
     m = model.load(model_file)
     # The first frames size the carving lists and, when not given, the body height.
     first = [seq.frame_silhouettes(t) for t in range(min(10, seq.n_frames))]

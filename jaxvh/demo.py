@@ -82,9 +82,7 @@ def run(out: Path, *, motion: str = "dance_a", cameras: int = 8, train_frames: i
     trained, summary = model.train(train_seq, model.TrainConfig(gpdm_steps=gpdm_steps),
                                    progress=progress)
     model.save(trained, out / "model.npz")
-    test = synth.generate(motion, "loose", 8, test_frames, 1, seed, progress=progress)
-    if cameras == 4:
-        test = evaluate.camera_subset(test)
+    test = synth.generate(motion, "loose", cameras, test_frames, 1, seed, progress=progress)
     params = tracker.default_params()
     first = [test.frame_silhouettes(t) for t in range(min(10, test_frames))]
     base = tracker.make_tracker(trained, test.rig, test.grid, body_height=test.subject.height,

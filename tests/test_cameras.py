@@ -62,6 +62,15 @@ def test_studio_rig_looks_at_target_and_sees_default_grid():
     np.testing.assert_allclose(np.asarray(four.t), np.asarray(rig.t)[[0, 2, 4, 6]])
 
 
+def test_evenly_spaced_subsets_and_their_refusal():
+    assert cameras.FOUR_OF_EIGHT == cameras.evenly_spaced(8, 4) == (0, 2, 4, 6)
+    assert cameras.evenly_spaced(12, 3) == (0, 4, 8)
+    assert cameras.evenly_spaced(6, 6) == tuple(range(6))
+    for n in (3, 0, 16):
+        with pytest.raises(ValueError, match="must divide 8"):
+            cameras.evenly_spaced(8, n)
+
+
 def test_rig_json_roundtrip(tmp_path, rng):
     rig = _random_rig(rng)
     cameras.save_json(rig, tmp_path / "rig.json")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from jaxvh import synth
+from jaxvh import cameras, carve, synth
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +53,9 @@ def test_walk_stays_in_the_capture_area():
 def test_bad_requests_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match="clothing"):
         synth.generate("walk", "baggy", 8, 2, progress=False)
-    with pytest.raises(ValueError, match="cameras"):
-        synth.generate("walk", "tight", 6, 2, progress=False)
+    for n in (0, 2.5):
+        with pytest.raises(ValueError, match="cameras"):
+            synth.generate("walk", "tight", n, 2, progress=False)
     with pytest.raises(ValueError, match="available"):
         synth.generate("moonwalk", "tight", 8, 2, progress=False)
     bad = tmp_path / "x.npz"
@@ -84,3 +85,30 @@ def test_every_shipped_clip_renders_in_a_skirt(name):
     seq = synth.generate(name, "loose", 4, 2, subject=1, progress=False)
     assert seq.packed_silhouettes.any(axis=(2, 3)).all()
     assert seq.refined_volume(1).any()
+
+
+@pytest.mark.parametrize("n", [1, 4, 6, 8, 12])
+def test_studio_cameras_stand_on_the_ring_and_look_at_the_target(n):
+    """Any count: camera centres (-R^T t) at azimuths 22.5 + 360 k / n degrees on the
+    3.6 m ring at 2.6 m, the target (0, 0, 0.9) at the principal point."""
+    rig = synth.studio_cameras(n)
+    assert rig.n_cameras == n
+    a = np.deg2rad(22.5 + 360.0 * np.arange(n) / n)
+    expected = np.stack([3.6 * np.cos(a), 3.6 * np.sin(a), np.full(n, 2.6)], 1)
+    centres = -np.einsum("cji,cj->ci", np.asarray(rig.R), np.asarray(rig.t))
+    np.testing.assert_allclose(centres, expected, atol=1e-9)
+    uv, _ = cameras.project(rig, np.array([[0.0, 0.0, 0.9]]))
+    np.testing.assert_allclose(np.asarray(uv[:, 0]), [[511.5, 383.5]] * n, atol=1e-3)
+
+
+def test_six_cameras_render_the_same_body_as_eight():
+    """A count that does not divide 8 gets its own ring; the frame's refined volume does
+    not depend on the rig, and the 6 cameras' visual hull contains it."""
+    six = synth.generate("walk", "loose", 6, 1, subject=1, seed=0, progress=False)
+    eight = synth.generate("walk", "loose", 8, 1, subject=1, seed=0, progress=False)
+    assert six.packed_silhouettes.shape[1] == 6
+    np.testing.assert_array_equal(six.refined_volume(0), eight.refined_volume(0))
+    hull = np.asarray(carve.visual_hull(six.rig, six.grid, six.frame_silhouettes(0)))
+    refined = six.refined_volume(0)
+    assert (hull & refined).sum() >= 0.99 * refined.sum()
+    assert hull.sum() > refined.sum()

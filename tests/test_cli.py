@@ -1,0 +1,13 @@
+from typer.testing import CliRunner
+
+from jaxvh import synth
+from jaxvh.cli import app
+
+
+def test_track_refuses_a_camera_count_that_is_no_even_subset(tmp_path):
+    path = tmp_path / "seq.npz"
+    synth.save(synth.generate("walk", "tight", 8, 1, progress=False), path)
+    result = CliRunner().invoke(app, ["track", str(path), "--model", str(tmp_path / "m.npz"),
+                                      "--cameras", "3"])
+    assert result.exit_code != 0
+    assert "must divide 8" in result.output
