@@ -130,9 +130,9 @@ def _digest(path: Path) -> str:
     return hashlib.sha1(path.read_bytes()).hexdigest()[:8]
 
 
-def test_views(clip: str, clothing: str, frames: int, subject: int, seed: int,
-               cameras: list[int]) -> dict:
-    """Test subject `subject` seen by each camera count: {cameras: Sequence}. Counts that
+def studio_views(clip: str, clothing: str, frames: int, subject: int, seed: int,
+                 cameras: list[int]) -> dict:
+    """Subject `subject` seen by each camera count: {cameras: Sequence}. Counts that
     divide 8 share one 8-camera rendering (its evenly spaced subsets, `camera_subset`);
     any other count is rendered on its own ring (`synth.studio_cameras`)."""
     eight = (synth.generate(clip, clothing, 8, frames, subject, seed)
@@ -140,6 +140,18 @@ def test_views(clip: str, clothing: str, frames: int, subject: int, seed: int,
     return {c: (evaluate.camera_subset(eight, evenly_spaced(8, c)) if 8 % c == 0
                 else synth.generate(clip, clothing, c, frames, subject, seed))
             for c in cameras}
+
+
+def sized_plans(clip: str, clothing: str, frames: int, seed: int, cameras: list[int]) -> dict:
+    """Carving plans {cameras: CarvePlan} with their fixed lists sized on every third
+    frame of the training subject's sequence (`carve.sized_for`: 1.5 x the most a frame
+    needs, never below the defaults, which wide poses such as dance_b's and run's
+    overflow)."""
+    grid = carve.studio_grid(0.01, synth.GRID_SIZE)
+    views = studio_views(clip, clothing, frames, 0, seed, cameras)
+    return {c: carve.sized_for(carve.plan(v.rig, grid),
+                               (v.frame_silhouettes(t) for t in range(0, v.n_frames, 3)))
+            for c, v in views.items()}
 
 
 def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
@@ -174,7 +186,7 @@ def _nearest(X, ref):
 
 def diagnose(m: model.Model, views: dict, plans: dict, every: int) -> dict:
     """Oracle-input diagnostics on frames 0, every, 2 every, ... of a test sequence,
-    views {cameras: Sequence} (`test_views`) with their carving plans {cameras: plan}.
+    views {cameras: Sequence} (`studio_views`) with their carving plans {cameras: plan}.
 
     Per camera count: phantom ratio (hull / refined voxels), and for descriptors of
     the refined volume and of the hull, both at the TRUE heading: f^-1's distance to
@@ -232,13 +244,13 @@ def run(args) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     params = args.tracker_params
-    # Tracks are cached under a tag of what they depend on: the model file, and for
-    # M4/M5 the particles and the hyperparameters' values (the detection methods use
-    # neither).
+    # Tracks are cached under a tag of what they depend on: the model file and the
+    # carving lists' sizes, and for M4/M5 the particles and the hyperparameters' values
+    # (the detection methods use neither).
     values = {k: float(v) for k, v in params._asdict().items()}
-    def tag_of(meth, model_digest):
+    def tag_of(meth, model_digest, plan):
         return hashlib.sha1(json.dumps(
-            [args.seed, args.frames, model_digest]
+            [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS]]
             + ([values, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
             sort_keys=True).encode()).hexdigest()[:8]
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
@@ -254,8 +266,7 @@ def run(args) -> dict:
                                       for mo in args.clips}},
               "paper": PAPER, "rms_deg": {}, "geodesic_deg": {}, "heading_error_deg": {},
               "heading_error_median_deg": {}, "per_subject": {}, "diagnostics": {},
-              "training": {}, "timings": {}}
-    plans: dict[int, carve.CarvePlan] = {}
+              "training": {}, "carving_lists": {}, "timings": {}}
     traces = {}   # (motion, cams, subject, method) -> per-frame arrays, for the figures
     start_all = time.perf_counter()
     for motion, clip in args.clips.items():
@@ -263,13 +274,11 @@ def run(args) -> dict:
         m, summary, model_digest = trained_model(out, motion, clip, clothing,
                                                  args.train_frames, args.seed)
         result["training"][motion] = summary
-        base = {}
-        for c in args.cameras:
-            if c not in plans:
-                grid = carve.studio_grid(0.01, synth.GRID_SIZE)
-                plans[c] = tracker.make_tracker(m, synth.studio_cameras(c), grid).plan
-            base[c] = tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
-                                      n_particles=args.particles)
+        plans = sized_plans(clip, clothing, args.train_frames, args.seed, args.cameras)
+        result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
+                                           for c, p in plans.items()}
+        base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
+                                   n_particles=args.particles) for c in args.cameras}
         per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
         diags = []
         timing = {str(c): {meth: {"fps": [], "first_frame_s": []} for meth in args.methods}
@@ -277,14 +286,14 @@ def run(args) -> dict:
         subjects = range(args.first_subject, args.first_subject + args.subjects)
         for s in tqdm(subjects, desc=f"{motion} subjects"):
             tags = {(c, meth): f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
-                               f"{tag_of(meth, model_digest)}"
+                               f"{tag_of(meth, model_digest, plans[c])}"
                     for c in args.cameras for meth in args.methods}
             diag_path = out / "tracks" / (f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-"
                                           f"{args.diagnose_every}-{model_digest}.json")
             cached = all((out / "tracks" / f"{t}.npz").is_file() for t in tags.values())
             views = None
             if not cached or (args.diagnose_every and not diag_path.is_file()):
-                views = test_views(clip, clothing, args.frames, s, args.seed, args.cameras)
+                views = studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
             key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
             for (c, meth), tag in tags.items():
                 height = views[c].subject.height if views else 1.0   # unused when cached
@@ -379,6 +388,10 @@ def markdown(result: dict) -> str:
     for cell, checks in result["ordering"].items():
         lines.append(f"- {cell}: " + ", ".join(f"{k} {'yes' if v else 'NO'}"
                                               for k, v in checks.items()))
+    overflow = {f"{mo}/{c}": sum(r["overflow"] for r in byc[cfg["methods"][0]])
+                for mo, per in result["per_subject"].items() for c, byc in per.items()}
+    lines += ["", "Frames whose carving lists overflowed (incomplete hulls): "
+              + (", ".join(f"{k} {n}" for k, n in overflow.items() if n) or "none") + "."]
     if result["diagnostics"]:
         lines += ["", "## Diagnostics (oracle inputs at the true heading, mean over subjects)", "",
                   "| motion | input | phantom ratio | f^-1 gap | M3 chain RMS | M1 RMS |",

@@ -18,6 +18,7 @@ paper's 4-camera view of an 8-camera sequence without rendering it again.
 from __future__ import annotations
 
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -130,6 +131,11 @@ def run_sequence(tracker, params, key, seq, progress: bool = True) -> dict:
         start = now
     out = {k: np.stack(v) for k, v in rows.items()}
     out["step_s"] = np.asarray(step_s)
+    if out["overflow"].any():
+        warnings.warn(f"{int(out['overflow'].sum())} of {T} frames overflowed the carving "
+                      "lists: their hulls are incomplete; size the plan for such frames "
+                      "(make_tracker(..., sample_silhouettes=...), carve.sized_for)",
+                      stacklevel=2)
     if getattr(seq, "joint_angles", None) is not None:
         out["rms_deg"] = rms_per_frame(out["joint_angles"], seq.joint_angles)
         out["geodesic_deg"] = geodesic_per_frame(out["joint_angles"], seq.joint_angles,
