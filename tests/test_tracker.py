@@ -283,3 +283,23 @@ def test_the_default_carving_share_is_substantial_where_the_papers_w_is_inert(tr
             share.append(1 - np.exp(-s2 / w))
     assert np.median(shares[w_default]) > 0.1, shares
     assert np.median(shares[10.0]) < 0.02, shares
+
+
+def test_overflowing_carving_lists_are_flagged_per_frame_and_warned(trained, test_seq):
+    """A partial-cell list too short for the hull: a frame is flagged exactly when the
+    hull (carved with the default lists) needs more partial cells than the list holds,
+    and run_sequence warns."""
+    from jaxvh import carve, evaluate
+    _, m, _ = trained
+    short = 2800     # this walk's frames need 2500-3200 partial cells
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M1",
+                              body_height=test_seq.subject.height, max_partial=short,
+                              max_coarse=2048, max_tests=16384)   # the others at their defaults
+    need = np.array([int(carve.carve(carve.plan(test_seq.rig, test_seq.grid),
+                                     jnp.asarray(test_seq.frame_silhouettes(t))).n_partial)
+                     for t in range(test_seq.n_frames)])
+    assert (need > short).any() and (need <= short).any()
+    with pytest.warns(UserWarning, match="overflowed the carving lists"):
+        out = evaluate.run_sequence(tr, tracker.default_params(), jax.random.key(0), test_seq,
+                                    progress=False)
+    np.testing.assert_array_equal(out["overflow"], need > short)
