@@ -134,7 +134,7 @@ def studio_views(clip: str, clothing: str, frames: int, subject: int, seed: int,
                  cameras: list[int]) -> dict:
     """Subject `subject` seen by each camera count: {cameras: Sequence}. Counts that
     divide 8 share one 8-camera rendering (its evenly spaced subsets, `camera_subset`);
-    any other count is rendered on its own ring (`synth.studio_cameras`)."""
+    any other count is rendered on its own ring (`jaxvh.cameras.studio_rig`)."""
     eight = (synth.generate(clip, clothing, 8, frames, subject, seed)
              if any(8 % c == 0 for c in cameras) else None)
     return {c: (evaluate.camera_subset(eight, evenly_spaced(8, c)) if 8 % c == 0

@@ -62,6 +62,25 @@ def test_studio_rig_looks_at_target_and_sees_default_grid():
     np.testing.assert_allclose(np.asarray(four.t), np.asarray(rig.t)[[0, 2, 4, 6]])
 
 
+@pytest.mark.parametrize("n", [1, 4, 6, 8, 12])
+def test_studio_rig_of_any_count_stands_on_the_ring_and_looks_at_the_target(n):
+    """Camera centres (-R^T t) at azimuths 22.5 + 360 k / n degrees on the 3.6 m ring
+    at 2.6 m, the target (0, 0, 0.9) at the principal point; a count that divides 8 is
+    bit for bit the 8-camera rig's evenly spaced subset (so renders equal subsets')."""
+    rig = cameras.studio_rig(n)
+    assert rig.n_cameras == n
+    a = np.deg2rad(22.5 + 360.0 * np.arange(n) / n)
+    expected = np.stack([3.6 * np.cos(a), 3.6 * np.sin(a), np.full(n, 2.6)], 1)
+    centres = -np.einsum("cji,cj->ci", np.asarray(rig.R), np.asarray(rig.t))
+    np.testing.assert_allclose(centres, expected, atol=1e-9)
+    uv, _ = cameras.project(rig, np.array([[0.0, 0.0, 0.9]]))
+    np.testing.assert_allclose(np.asarray(uv[:, 0]), [[511.5, 383.5]] * n, atol=1e-3)
+    if 8 % n == 0:
+        sub = cameras.studio_rig(8).subset(cameras.evenly_spaced(8, n))
+        for k in ("K", "R", "t", "dist"):
+            np.testing.assert_array_equal(np.asarray(getattr(rig, k)), np.asarray(getattr(sub, k)))
+
+
 def test_evenly_spaced_subsets_and_their_refusal():
     assert cameras.FOUR_OF_EIGHT == cameras.evenly_spaced(8, 4) == (0, 2, 4, 6)
     assert cameras.evenly_spaced(12, 3) == (0, 4, 8)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from jaxvh import cameras, carve, synth
+from jaxvh import carve, synth
 
 
 @pytest.fixture(scope="module")
@@ -85,20 +85,6 @@ def test_every_shipped_clip_renders_in_a_skirt(name):
     seq = synth.generate(name, "loose", 4, 2, subject=1, progress=False)
     assert seq.packed_silhouettes.any(axis=(2, 3)).all()
     assert seq.refined_volume(1).any()
-
-
-@pytest.mark.parametrize("n", [1, 4, 6, 8, 12])
-def test_studio_cameras_stand_on_the_ring_and_look_at_the_target(n):
-    """Any count: camera centres (-R^T t) at azimuths 22.5 + 360 k / n degrees on the
-    3.6 m ring at 2.6 m, the target (0, 0, 0.9) at the principal point."""
-    rig = synth.studio_cameras(n)
-    assert rig.n_cameras == n
-    a = np.deg2rad(22.5 + 360.0 * np.arange(n) / n)
-    expected = np.stack([3.6 * np.cos(a), 3.6 * np.sin(a), np.full(n, 2.6)], 1)
-    centres = -np.einsum("cji,cj->ci", np.asarray(rig.R), np.asarray(rig.t))
-    np.testing.assert_allclose(centres, expected, atol=1e-9)
-    uv, _ = cameras.project(rig, np.array([[0.0, 0.0, 0.9]]))
-    np.testing.assert_allclose(np.asarray(uv[:, 0]), [[511.5, 383.5]] * n, atol=1e-3)
 
 
 def test_six_cameras_render_the_same_body_as_eight():

@@ -23,7 +23,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import jaxvh
-from jaxvh.cameras import Rig, evenly_spaced, make_rig, studio_rig
+from jaxvh.cameras import Rig, make_rig, studio_rig
 from jaxvh.carve import Grid, studio_grid
 from jaxvh.fileformat import check_header
 from jaxvh.synth import body, mocap, render, skeleton
@@ -31,7 +31,6 @@ from jaxvh.synth import body, mocap, render, skeleton
 FORMAT = "jaxvh-sequence"
 VERSION = 1
 CLOTHING = ("tight", "loose")
-STUDIO_CAMERAS = 8             # the paper's rig; other counts stand on the same ring
 GRID_SIZE = (2.0, 2.0, 2.4)   # m: the studio's capture area, tall enough for raised arms
 WARMUP_S = 1.0                # s of motion played before frame 0 to settle the skirt
 
@@ -125,27 +124,19 @@ def _moving_average(x, window: int):
     return (c[window:] - c[:-window]) / window
 
 
-def studio_cameras(n_cameras: int = STUDIO_CAMERAS) -> Rig:
-    """The studio's rig of `n_cameras` on its ring (`jaxvh.cameras.studio_rig`): where
-    the count divides 8, the evenly spaced subset of the 8-camera rig (4: the paper's
-    every second camera), so that its renders are those of the 8 cameras' subset."""
-    if int(n_cameras) != n_cameras or n_cameras < 1:
-        raise ValueError(f"the studio needs a positive whole number of cameras, got {n_cameras}")
-    if STUDIO_CAMERAS % n_cameras == 0:
-        return studio_rig(STUDIO_CAMERAS).subset(evenly_spaced(STUDIO_CAMERAS, n_cameras))
-    return studio_rig(int(n_cameras))
-
-
 def generate(motion, clothing: str = "tight", n_cameras: int = 8, frames: int = 300,
              subject: int | Subject = 0, seed: int = 0, *, progress: bool = True) -> Sequence:
     """Render `frames` frames (30 fps) of `motion` (a clip name or path) played by a
     subject (an index for `make_subject(subject, seed)`, or a Subject) in `clothing`
-    ("tight" | "loose") before `n_cameras` studio cameras (`studio_cameras`)."""
+    ("tight" | "loose") before `n_cameras` cameras on the studio's ring (`studio_rig`;
+    a count that divides 8 gives exactly the 8-camera rig's evenly spaced subset)."""
     if clothing not in CLOTHING:
         raise ValueError(f"clothing must be one of {CLOTHING}, got {clothing!r}")
     if int(frames) != frames or frames < 1:
         raise ValueError(f"frames must be a positive integer, got {frames}")
-    rig = studio_cameras(n_cameras)
+    if int(n_cameras) != n_cameras or n_cameras < 1:
+        raise ValueError(f"the studio needs a positive whole number of cameras, got {n_cameras}")
+    rig = studio_rig(int(n_cameras))
     clip = mocap.load_clip(motion)
     subj = subject if isinstance(subject, Subject) else make_subject(subject, seed)
     geometry, angles, root_p, root_R, joints = _play(clip, subj, clothing, int(frames))
