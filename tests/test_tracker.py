@@ -303,3 +303,18 @@ def test_overflowing_carving_lists_are_flagged_per_frame_and_warned(trained, tes
         out = evaluate.run_sequence(tr, tracker.default_params(), jax.random.key(0), test_seq,
                                     progress=False)
     np.testing.assert_array_equal(out["overflow"], need > short)
+
+
+def test_orientation_scores_are_cross_correlations_in_the_gpdms_metric(trained, test_seq):
+    # Oracle: numpy, the paper's NCC (no mean removal) of each candidate with each
+    # training descriptor after scaling dimension k by the GPDM's w_k, best per candidate.
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=test_seq.subject.height)
+    V, _, _ = tracker._observe(tr, jnp.asarray(test_seq.frame_silhouettes(5)))
+    w = np.exp(np.asarray(m.gpdm.log_w, np.float64))
+    a = np.asarray(V, np.float64) * w
+    b = np.asarray(m.train_descriptors, np.float64) * w
+    ncc = (a @ b.T) / np.sqrt((a * a).sum(1)[:, None] * (b * b).sum(1)[None])
+    assert np.ptp(w) > 1.0                       # the metric is not the plain one here
+    np.testing.assert_allclose(np.asarray(tracker._training_scores(tr, V)), ncc.max(1),
+                               rtol=1e-5)
