@@ -10,8 +10,7 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
    per azimuth bin (one fine histogram, exact shifts), theta-hat within `window`
    candidates of the last orientation (over the full circle at the first frame and
    whenever the track was lost) maximising the normalised cross-correlation with the
-   nearest training descriptor in the GPDM's metric (each dimension scaled by the
-   GPDM's learned output scale; `orientation="training"`, the default, as M1-M3 do),
+   nearest training descriptor (`orientation="training"`, the default, as M1-M3 do),
    or, the paper's step 3, its reliability-weighted sum over the f(x_i)
    (`orientation="particles"`; it drifts: see the README's Table 1 notes);
 4. v = v^theta-hat;
@@ -278,12 +277,9 @@ def _observe(tracker: Tracker, silhouettes):
 
 
 def _training_scores(tracker: Tracker, V):
-    """Each candidate's best cross-correlation with a training descriptor, both in the
-    GPDM's metric (dimension k scaled by its learned output scale w_k, in whose units
-    the observation noise is the same in every dimension); (T, D) -> (T,)."""
-    w = jnp.exp(tracker.model.gpdm.log_w)
-    train = tracker.model.train_descriptors * w
-    return jnp.max(jax.vmap(lambda v: jax.vmap(lambda t: _ncc(v * w, t))(train))(V), axis=1)
+    """Each candidate's best cross-correlation with a training descriptor; (T, D) -> (T,)."""
+    train = tracker.model.train_descriptors
+    return jnp.max(jax.vmap(lambda v: jax.vmap(lambda t: _ncc(v, t))(train))(V), axis=1)
 
 
 def _choose_orientation(tracker: Tracker, scores, lost, prev_step):

@@ -305,16 +305,16 @@ def test_overflowing_carving_lists_are_flagged_per_frame_and_warned(trained, tes
     np.testing.assert_array_equal(out["overflow"], need > short)
 
 
-def test_orientation_scores_are_cross_correlations_in_the_gpdms_metric(trained, test_seq):
+def test_orientation_scores_are_the_best_cross_correlation_with_a_training_descriptor(
+        trained, test_seq):
     # Oracle: numpy, the paper's NCC (no mean removal) of each candidate with each
-    # training descriptor after scaling dimension k by the GPDM's w_k, best per candidate.
+    # training descriptor, best per candidate.
     _, m, _ = trained
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=test_seq.subject.height)
     V, _, _ = tracker._observe(tr, jnp.asarray(test_seq.frame_silhouettes(5)))
-    w = np.exp(np.asarray(m.gpdm.log_w, np.float64))
-    a = np.asarray(V, np.float64) * w
-    b = np.asarray(m.train_descriptors, np.float64) * w
+    a = np.asarray(V, np.float64)
+    b = np.asarray(m.train_descriptors, np.float64)
     ncc = (a @ b.T) / np.sqrt((a * a).sum(1)[:, None] * (b * b).sum(1)[None])
-    assert np.ptp(w) > 1.0                       # the metric is not the plain one here
+    assert np.ptp(ncc.max(1)) > 1e-3             # the candidates differ
     np.testing.assert_allclose(np.asarray(tracker._training_scores(tr, V)), ncc.max(1),
                                rtol=1e-5)
