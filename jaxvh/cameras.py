@@ -148,8 +148,9 @@ def studio_rig(n_cameras: int = 8, *, width: int = 1024, height: int = 768,
     the paper's 4-camera setting (every second camera, 90 degrees apart).
     The defaults see all of `jaxvh.carve.studio_grid()` from every camera.
     """
-    if n_cameras < 1:
-        raise ValueError(f"a rig needs at least one camera, got {n_cameras}")
+    if int(n_cameras) != n_cameras or n_cameras < 1:
+        raise ValueError(f"the studio needs a positive whole number of cameras, got {n_cameras}")
+    n_cameras = int(n_cameras)
     K = np.array([[focal_px, 0, (width - 1) / 2], [0, focal_px, (height - 1) / 2], [0, 0, 1]])
     Rs, ts = [], []
     for k in range(n_cameras):

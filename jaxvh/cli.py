@@ -128,13 +128,13 @@ def track(
         except ValueError as err:
             raise typer.BadParameter(str(err), param_hint="--cameras") from None
     m = model.load(model_file)
-    # 30 frames spread over the sequence size the carving lists; the first 10 give the
-    # body height when it is not given.
-    spread = range(0, seq.n_frames, max(1, seq.n_frames // 30))
+    # At most 30 frames spread over the sequence size the carving lists; the first 10
+    # give the body height when it is not given.
+    spread = np.unique(np.linspace(0, seq.n_frames - 1, min(30, seq.n_frames)).astype(int))
     tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
                               sample_silhouettes=(seq.frame_silhouettes(t) for t in spread))
-    first = [seq.frame_silhouettes(t) for t in range(min(10, seq.n_frames))]
     if body_height <= 0:
+        first = [seq.frame_silhouettes(t) for t in range(min(10, seq.n_frames))]
         body_height = tracker.estimate_body_height(tr, first)
         typer.echo(f"estimated body height {body_height:.3f} m from the visual hull")
     tr = tracker.with_body_height(tr, body_height)

@@ -81,6 +81,12 @@ def test_studio_rig_of_any_count_stands_on_the_ring_and_looks_at_the_target(n):
             np.testing.assert_array_equal(np.asarray(getattr(rig, k)), np.asarray(getattr(sub, k)))
 
 
+@pytest.mark.parametrize("n", [0, -2, 2.5])
+def test_studio_rig_refuses_a_count_that_is_not_a_positive_whole_number(n):
+    with pytest.raises(ValueError, match="positive whole number of cameras"):
+        cameras.studio_rig(n)
+
+
 def test_evenly_spaced_subsets_and_their_refusal():
     assert cameras.FOUR_OF_EIGHT == cameras.evenly_spaced(8, 4) == (0, 2, 4, 6)
     assert cameras.evenly_spaced(12, 3) == (0, 4, 8)

@@ -295,8 +295,8 @@ def test_overflowing_carving_lists_are_flagged_per_frame_and_warned(trained, tes
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M1",
                               body_height=test_seq.subject.height, max_partial=short,
                               max_coarse=2048, max_tests=16384)   # the others at their defaults
-    need = np.array([int(carve.carve(carve.plan(test_seq.rig, test_seq.grid),
-                                     jnp.asarray(test_seq.frame_silhouettes(t))).n_partial)
+    default_plan = carve.plan(test_seq.rig, test_seq.grid)
+    need = np.array([int(carve.carve(default_plan, jnp.asarray(test_seq.frame_silhouettes(t))).n_partial)
                      for t in range(test_seq.n_frames)])
     assert (need > short).any() and (need <= short).any()
     with pytest.warns(UserWarning, match="overflowed the carving lists"):

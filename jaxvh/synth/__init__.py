@@ -134,9 +134,7 @@ def generate(motion, clothing: str = "tight", n_cameras: int = 8, frames: int = 
         raise ValueError(f"clothing must be one of {CLOTHING}, got {clothing!r}")
     if int(frames) != frames or frames < 1:
         raise ValueError(f"frames must be a positive integer, got {frames}")
-    if int(n_cameras) != n_cameras or n_cameras < 1:
-        raise ValueError(f"the studio needs a positive whole number of cameras, got {n_cameras}")
-    rig = studio_rig(int(n_cameras))
+    rig = studio_rig(n_cameras)
     clip = mocap.load_clip(motion)
     subj = subject if isinstance(subject, Subject) else make_subject(subject, seed)
     geometry, angles, root_p, root_R, joints = _play(clip, subj, clothing, int(frames))
