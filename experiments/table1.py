@@ -2,7 +2,8 @@
 
     python experiments/table1.py [--clips dance=dance_a,exercise=jump,walking=walk]
         [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--out table1]
-        [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--params process_noise=0.2,...]
+        [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
+        [--params process_noise=0.2,...]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
@@ -77,6 +78,9 @@ def parse_args(argv):
     ap.add_argument("--methods", default="M1,M2,M3,M4,M5")
     ap.add_argument("--cameras", default="8,4")
     ap.add_argument("--particles", type=int, default=256)
+    ap.add_argument("--inverse", default="refined", choices=tracker.INVERSES,
+                    help="f^-1: the RVM refined on the GPDM's map (default), or the RVM alone "
+                         "(the paper's)")
     ap.add_argument("--params", default="",
                     help="tracker hyperparameter overrides, e.g. process_noise=0.2,nu=0.07")
     ap.add_argument("--diagnose-every", type=int, default=10,
@@ -170,9 +174,10 @@ _hull_descriptor = eqx.filter_jit(descriptor.hull_descriptors)
 _dense_count = eqx.filter_jit(lambda p, hull: jnp.sum(carve.to_dense(p, hull)))
 
 
-def _detect(m: model.Model, V):
-    """Descriptors (N, D) -> f^-1 latents (N, d), M3 angles (N, J), M1 angles (N, J)."""
-    X, _ = jax.vmap(lambda v: rvm.predict(m.inverse_map, v))(jnp.asarray(V, jnp.float32))
+def _detect(m: model.Model, V, how: str):
+    """Descriptors (N, D) -> f^-1 latents (N, d) (`tracker.inverse`, `how`), M3 angles
+    (N, J), M1 angles (N, J)."""
+    X = jax.jit(jax.vmap(lambda v: tracker.inverse(m, v, how)))(jnp.asarray(V, jnp.float32))
     Z, _ = jax.vmap(lambda x: rvm.predict(m.pose_map, x))(X)
     A3 = jax.vmap(lambda z: pca.inverse(m.pose_pca, z))(Z)
     A1, _ = jax.vmap(lambda v: rvm.predict(m.direct_map, v))(jnp.asarray(V, jnp.float32))
@@ -184,7 +189,7 @@ def _nearest(X, ref):
     return np.sqrt(((X[:, None] - ref[None]) ** 2).sum(-1).min(1))
 
 
-def diagnose(m: model.Model, views: dict, plans: dict, every: int) -> dict:
+def diagnose(m: model.Model, views: dict, plans: dict, every: int, how: str) -> dict:
     """Oracle-input diagnostics on frames 0, every, 2 every, ... of a test sequence,
     views {cameras: Sequence} (`studio_views`) with their carving plans {cameras: plan}.
 
@@ -212,9 +217,9 @@ def diagnose(m: model.Model, views: dict, plans: dict, every: int) -> dict:
                                           config=m.config.descriptor)
             hull_V[c].append(np.asarray(d[0]))
             hull_n[c].append(int(_dense_count(plans[c], hull)))
-    train_X, _, _ = _detect(m, np.asarray(m.train_descriptors))
+    train_X, _, _ = _detect(m, np.asarray(m.train_descriptors), how)
     spacing = np.sqrt(np.sort(((X_train[:, None] - X_train[None]) ** 2).sum(-1), 1)[:, 1])
-    X, A3, A1 = _detect(m, np.stack(refined_V))
+    X, A3, A1 = _detect(m, np.stack(refined_V), how)
     pose = m.pose_pca
     recon = np.asarray(jax.vmap(lambda a: pca.inverse(pose, pca.transform(pose, a)))(
         jnp.asarray(true, jnp.float32)))
@@ -225,7 +230,7 @@ def diagnose(m: model.Model, views: dict, plans: dict, every: int) -> dict:
                        "rms_M3_chain": evaluate.rms_deg(A3, true),
                        "rms_M1": evaluate.rms_deg(A1, true)}}
     for c in views:
-        X, A3, A1 = _detect(m, np.stack(hull_V[c]))
+        X, A3, A1 = _detect(m, np.stack(hull_V[c]), how)
         out[str(c)] = {"phantom_ratio": float(np.mean(np.array(hull_n[c]) / np.array(refined_n))),
                        "fInv_gap": float(np.median(_nearest(X, X_train))),
                        "rms_M3_chain": evaluate.rms_deg(A3, true),
@@ -245,12 +250,13 @@ def run(args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     params = args.tracker_params
     # Tracks are cached under a tag of what they depend on: the model file and the
-    # carving lists' sizes, and for M4/M5 the particles and the hyperparameters' values
-    # (the detection methods use neither).
+    # carving lists' sizes, f^-1, and for M4/M5 the particles and the hyperparameters'
+    # values (the detection methods use neither).
     values = {k: float(v) for k, v in params._asdict().items()}
     def tag_of(meth, model_digest, plan):
         return hashlib.sha1(json.dumps(
-            [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS]]
+            [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS],
+             args.inverse]
             + ([values, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
             sort_keys=True).encode()).hexdigest()[:8]
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
@@ -258,7 +264,7 @@ def run(args) -> dict:
                          "train_frames": args.train_frames,
                          "seed": args.seed, "filter_seed": args.filter_seed,
                          "methods": args.methods, "cameras": args.cameras,
-                         "particles": args.particles,
+                         "particles": args.particles, "inverse": args.inverse,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
                          "body_height": "the test subject's (given)",
@@ -278,7 +284,8 @@ def run(args) -> dict:
         result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
                                            for c, p in plans.items()}
         base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
-                                   n_particles=args.particles) for c in args.cameras}
+                                   n_particles=args.particles, inverse=args.inverse)
+                for c in args.cameras}
         per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
         diags = []
         timing = {str(c): {meth: {"fps": [], "first_frame_s": []} for meth in args.methods}
@@ -289,7 +296,8 @@ def run(args) -> dict:
                                f"{tag_of(meth, model_digest, plans[c])}"
                     for c in args.cameras for meth in args.methods}
             diag_path = out / "tracks" / (f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-"
-                                          f"{args.diagnose_every}-{model_digest}.json")
+                                          f"{args.diagnose_every}-{model_digest}-"
+                                          f"{args.inverse}.json")
             cached = all((out / "tracks" / f"{t}.npz").is_file() for t in tags.values())
             views = None
             if not cached or (args.diagnose_every and not diag_path.is_file()):
@@ -311,7 +319,7 @@ def run(args) -> dict:
                 timing[str(c)][meth]["first_frame_s"].append(float(res["step_s"][0]))
             if args.diagnose_every:
                 if not diag_path.is_file():
-                    d = diagnose(m, views, plans, args.diagnose_every)
+                    d = diagnose(m, views, plans, args.diagnose_every, args.inverse)
                     diag_path.write_text(json.dumps(d))
                 diags.append(json.loads(diag_path.read_text()))
         for key_, table in (("rms_deg", "rms_deg"), ("geodesic_deg", "geodesic_deg"),
@@ -359,7 +367,7 @@ def markdown(result: dict) -> str:
              f"Subjects {first}..{last} x {cfg['frames']} frames per motion (training "
              f"subject 0 x {cfg.get('train_frames', cfg['frames'])} frames), seed "
              f"{cfg['seed']} (particle filters: {cfg.get('filter_seed', cfg['seed'])}), "
-             f"{cfg['particles']} particles; clips "
+             f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
              + f"; tracker params {cfg['params']} (overrides: {cfg['param_overrides'] or 'none'}).",
              ""]

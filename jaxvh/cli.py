@@ -102,6 +102,8 @@ def track(
     cameras: int = typer.Option(0, help="track with N evenly spaced cameras of the sequence's "
                                         "(4 of 8: the paper's subset; 0: all of them)"),
     particles: int = typer.Option(256, help="particles (M4, M5)"),
+    inverse: str = typer.Option("refined", help="f^-1: refined (the RVM refined on the GPDM's "
+                                               "map) or rvm (the paper's)"),
     body_height: float = typer.Option(0.0, help="subject height m (0: estimate it from "
                                                 "the visual hulls of the first frames)"),
     seed: int = typer.Option(0, help="seed of the particle filter"),
@@ -131,8 +133,12 @@ def track(
     # At most 30 frames spread over the sequence size the carving lists; the first 10
     # give the body height when it is not given.
     spread = np.unique(np.linspace(0, seq.n_frames - 1, min(30, seq.n_frames)).astype(int))
-    tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
-                              sample_silhouettes=(seq.frame_silhouettes(t) for t in spread))
+    try:
+        tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
+                                  inverse=inverse,
+                                  sample_silhouettes=(seq.frame_silhouettes(t) for t in spread))
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
     if body_height <= 0:
         first = [seq.frame_silhouettes(t) for t in range(min(10, seq.n_frames))]
         body_height = tracker.estimate_body_height(tr, first)

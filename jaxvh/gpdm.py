@@ -49,6 +49,7 @@ __all__ = [
     "dynamics_noise",
     "fit",
     "init_params",
+    "invert",
     "mu_V",
     "mu_X",
     "objective",
@@ -206,6 +207,18 @@ def sigma2_V(model: GPDM, x: jax.Array) -> jax.Array:
     """Variance of the (W-scaled) observation map at one latent point, eq. (6), noise
     excluded: ~0 on the training points, -> 1 far from them; (d,) -> ()."""
     return model.obs.variance(x)
+
+
+def invert(model: GPDM, v: jax.Array, x0: jax.Array, max_steps: int = 50) -> jax.Array:
+    """The latent point most likely to have produced v under the observation model,
+    argmin_x |W (v - mu_V(x))|^2 (its noise has variance sigma^2 / w_k^2 in dimension
+    k): optimistix's Levenberg-Marquardt from x0 (its last iterate when max_steps run
+    out; x0 should it not be finite); (D,), (d,) -> (d,)."""
+    w = jnp.exp(model.log_w)
+    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
+    sol = optx.least_squares(lambda x, target: w * (target - mu_V(model, x)), solver, x0,
+                             args=v, max_steps=max_steps, throw=False)
+    return jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, x0)
 
 
 def mu_X(model: GPDM, x: jax.Array) -> jax.Array:

@@ -16,7 +16,11 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
 4. v = v^theta-hat;
 5. per particle: carving (9) of v's radius half where r_rv < r_vh, penalty (8), and
    f^-1 of each carved descriptor (`visual_hull_constraint`); c(f^-1(v)) of the
-   input with w_input;
+   input with w_input. f^-1 (`inverse`): by default the RVM's prediction refined to
+   the latent point that best explains v under the GPDM's observation model
+   (`gpdm.invert`), and for the carved descriptors the RVM's prediction of each,
+   shifted by what the refinement moved f^-1(v); `inverse="rvm"` is the paper's
+   RVM alone;
 6. log-likelihoods -|x_i^theta - x_i|^2 / nu + log c(x_i) - log P_i, plus the log
    importance ratio prior / proposal of each particle (below);
 7. the weighted mean of the particles -> RVM -> pose latent -> PCA inverse -> angles;
@@ -75,12 +79,14 @@ from jaxvh.model import Model
 
 METHODS = ("M1", "M2", "M3", "M4", "M5")
 ORIENTATIONS = ("training", "particles")
+INVERSES = ("refined", "rvm")
 
 
 class Tracker(eqx.Module):
     """A model ready to track with one rig: the carving plan, the subject's height
     body_height () m, and the static settings of the step (orientation: how M4/M5
-    find theta-hat, one of ORIENTATIONS)."""
+    find theta-hat, one of ORIENTATIONS; inverse: how f^-1 is computed, one of
+    INVERSES, see `inverse`)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -91,6 +97,7 @@ class Tracker(eqx.Module):
     window: int = eqx.field(static=True, default=8)
     min_surface: int = eqx.field(static=True, default=50)
     orientation: str = eqx.field(static=True, default="training")
+    inverse: str = eqx.field(static=True, default="refined")
 
     @property
     def n_candidates(self) -> int:
@@ -202,8 +209,8 @@ class Estimate(NamedTuple):
 def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5",
                  body_height: float | None = None, n_particles: int = 256,
                  subdivisions: int = 4, window: int = 8, min_surface: int = 50,
-                 orientation: str = "training", sample_silhouettes=None,
-                 **plan_options) -> Tracker:
+                 orientation: str = "training", inverse: str = "refined",
+                 sample_silhouettes=None, **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
     sample_silhouettes: frames (each (C, H, W) bool) to size the carving's fixed cell
@@ -212,13 +219,15 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if orientation not in ORIENTATIONS:
         raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
+    if inverse not in INVERSES:
+        raise ValueError(f"inverse must be one of {INVERSES}, got {inverse!r}")
     if n_particles < 1 or subdivisions < 1 or window < 0:
         raise ValueError("n_particles and subdivisions must be >= 1 and window >= 0")
     p = carve.plan(rig, grid, **plan_options)
     if sample_silhouettes is not None:
         p = carve.sized_for(p, sample_silhouettes)
     tracker = Tracker(model, p, jnp.float32(model.body_height), method, n_particles,
-                      subdivisions, window, min_surface, orientation)
+                      subdivisions, window, min_surface, orientation, inverse)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -291,6 +300,16 @@ def _choose_orientation(tracker: Tracker, scores, lost, prev_step):
     return jnp.argmax(jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
 
 
+def inverse(model: Model, v, how: str = "refined"):
+    """f^-1: descriptor (D,) -> volume latent (d,). "rvm": the RVM's prediction (the
+    paper's); "refined": that prediction refined to the latent point most likely to
+    have produced v under the GPDM's observation model (`gpdm.invert`). The RVM
+    averages over its relevance vectors and lands between training poses; the
+    refinement inverts the GPDM's own map (see the README's Table 1 notes)."""
+    x, _ = rvm.predict(model.inverse_map, v)
+    return gpdm.invert(model.gpdm, v, x) if how == "refined" else x
+
+
 def _pose_from_latent(model: Model, x):
     """Volume latent (d,) -> joint angles (J,) through the pose RVM and PCA."""
     z, _ = rvm.predict(model.pose_map, x)
@@ -326,7 +345,7 @@ def _seed(tracker, params, state, silhouettes):
     V, valid, _ = _observe(tracker, silhouettes)
     step_idx = _choose_orientation(tracker, _training_scores(tracker, V), True, 0)
     key, sub = jax.random.split(state.key)
-    x_in, _ = rvm.predict(tracker.model.inverse_map, V[step_idx])
+    x_in = inverse(tracker.model, V[step_idx], tracker.inverse)
     seeded = _seeded(state._replace(key=key), params, x_in,
                      _around(params, sub, x_in, tracker.n_particles))
     seeded = seeded._replace(last_input=x_in, theta_step=step_idx)
@@ -432,7 +451,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         theta_step = jnp.where(state.lost, train_step, tracked_step)
     theta_step = jnp.where(valid, theta_step, state.theta_step)
     v = V[theta_step]
-    x_in, _ = rvm.predict(model.inverse_map, v)
+    x_in = inverse(model, v, tracker.inverse)
 
     if tracker.method in ("M4", "M5"):
         particles, log_ratio = propose(model, params, state, k_seed, x_in, valid)
@@ -440,7 +459,11 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         if tracker.method == "M5":
             v_carved, penalty = visual_hull_constraint(v, f, c, c_of(x_in, params.w_input),
                                                        params.penalty_const)
-            x_theta, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
+            # f^-1 of each carved descriptor: the RVM's, shifted by what the refinement
+            # moved f^-1 of the hull's own descriptor (no shift with inverse="rvm").
+            x_rvm, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(
+                jnp.concatenate([v[None], v_carved]))
+            x_theta = x_rvm[1:] + (x_in - x_rvm[0])
             loglik = (-jnp.sum((x_theta - particles) ** 2, 1) / params.nu
                       + jnp.log(c + 1e-30) - jnp.log(penalty))
         else:

@@ -128,3 +128,35 @@ def test_gpdm_fit_rejects_latent_dimension():
 def test_gpdm_fit_raises_when_objective_does_not_decrease():
     with pytest.raises(gpdm.GPDMFitError, match="did not decrease"):
         gpdm.fit(noisy_circle(N=20, D=4), d=2, max_steps=0, progress=False)
+
+
+def _np_mu_V(model, x):
+    """mu_V from the posterior's arrays in numpy: offset + k(x, X) alpha, k the RBF."""
+    rbf = model.obs.kernel.k1
+    s = np.exp(np.asarray(rbf.log_inv_lengthscale, np.float64))
+    X = np.asarray(model.X, np.float64)
+    k = np.exp(np.asarray(rbf.log_variance, np.float64)) * np.exp(
+        -0.5 * (((x[None] - X) * s) ** 2).sum(-1))
+    return np.asarray(model.obs.offset, np.float64) + k @ np.asarray(model.obs.alpha, np.float64)
+
+
+def test_gpdm_invert_matches_scipy_least_squares(fitted):
+    from scipy.optimize import least_squares
+    V, model, _ = fitted
+    w = np.exp(np.asarray(model.log_w, np.float64))
+    rng = np.random.default_rng(1)
+    for i in (10, 45, 80):
+        v = V[i] + 0.05 * rng.normal(size=V.shape[1])           # off the training set
+        x0 = np.asarray(model.X[i], np.float64) + 0.2 * rng.normal(size=2)
+        want = least_squares(lambda x, v=v: w * (v - _np_mu_V(model, x)), x0, method="lm",
+                             xtol=1e-12, ftol=1e-12).x
+        got = gpdm.invert(model, jnp.asarray(v, jnp.float32), jnp.asarray(x0, jnp.float32))
+        np.testing.assert_allclose(got, want, atol=2e-3)
+        assert np.linalg.norm(got - x0) > 0.05                 # it moved
+
+
+def test_gpdm_invert_keeps_the_start_for_a_non_finite_descriptor(fitted):
+    V, model, _ = fitted
+    x0 = model.X[5]
+    v = jnp.asarray(V[5], jnp.float32).at[0].set(jnp.nan)
+    np.testing.assert_array_equal(gpdm.invert(model, v, x0), x0)

@@ -119,6 +119,8 @@ def test_bad_tracker_settings_are_rejected(trained, test_seq):
         tracker.with_method(tracker.make_tracker(m, test_seq.rig, test_seq.grid), "M0")
     with pytest.raises(ValueError, match="orientation"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, orientation="compass")
+    with pytest.raises(ValueError, match="inverse"):
+        tracker.make_tracker(m, test_seq.rig, test_seq.grid, inverse="lookup")
     with pytest.raises(ValueError, match="body_height"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=17.0)
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, n_particles=8)
@@ -265,6 +267,21 @@ def test_visual_hull_constraint_carves_and_penalises_as_equations_8_and_9():
         np.testing.assert_allclose(penalty, [0.05 + 0.1], rtol=1e-6)
 
 
+def test_refined_inverse_finds_the_training_latents_better_than_the_rvm(trained):
+    # Each training descriptor came from its own latent point of the GPDM: the refined
+    # f^-1 (the GPDM's observation map inverted) lands well within the trajectory's
+    # spacing of it; the RVM, which averages over its relevance vectors, farther.
+    _, m, _ = trained
+    X = np.asarray(m.train_latent)
+    gap = {how: np.linalg.norm(np.asarray(jax.vmap(lambda v, how=how: tracker.inverse(m, v, how))(
+        m.train_descriptors)) - X, axis=1) for how in tracker.INVERSES}
+    np.testing.assert_allclose(gap["rvm"], np.linalg.norm(np.asarray(jax.vmap(
+        lambda v: rvm.predict(m.inverse_map, v)[0])(m.train_descriptors)) - X, axis=1))
+    spacing = np.median(np.sort(np.linalg.norm(X[:, None] - X[None], axis=-1), 1)[:, 1])
+    assert np.median(gap["refined"]) < 0.5 * np.median(gap["rvm"])
+    assert np.max(gap["refined"]) < 0.25 * spacing
+
+
 def test_the_default_carving_share_is_substantial_where_the_papers_w_is_inert(trained, test_seq):
     # (9) moves r_vh by (1 - c(f^-1(v))) c(x_i) of the gap. sigma_V^2 of our
     # unit-variance kernel lies in [0, 1], so the paper's w = 10 caps that share at
@@ -276,8 +293,7 @@ def test_the_default_carving_share_is_substantial_where_the_papers_w_is_inert(tr
     for t in range(0, test_seq.n_frames, 4):
         V, valid, _ = tracker._observe(tr, jnp.asarray(test_seq.frame_silhouettes(t)))
         k = tracker._choose_orientation(tr, tracker._training_scores(tr, V), True, 0)
-        x_in, _ = rvm.predict(m.inverse_map, V[k])
-        s2 = float(gpdm.sigma2_V(m.gpdm, x_in))
+        s2 = float(gpdm.sigma2_V(m.gpdm, tracker.inverse(m, V[k], tr.inverse)))
         assert valid and 0.0 <= s2 <= 1.0
         for w, share in shares.items():
             share.append(1 - np.exp(-s2 / w))
