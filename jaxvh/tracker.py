@@ -306,6 +306,8 @@ def inverse(model: Model, v, how: str = "refined"):
     have produced v under the GPDM's observation model (`gpdm.invert`). The RVM
     averages over its relevance vectors and lands between training poses; the
     refinement inverts the GPDM's own map (see the README's Table 1 notes)."""
+    if how not in INVERSES:
+        raise ValueError(f"inverse must be one of {INVERSES}, got {how!r}")
     x, _ = rvm.predict(model.inverse_map, v)
     return gpdm.invert(model.gpdm, v, x) if how == "refined" else x
 

@@ -121,6 +121,8 @@ def test_bad_tracker_settings_are_rejected(trained, test_seq):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, orientation="compass")
     with pytest.raises(ValueError, match="inverse"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, inverse="lookup")
+    with pytest.raises(ValueError, match="inverse"):
+        tracker.inverse(m, m.train_descriptors[0], "lookup")
     with pytest.raises(ValueError, match="body_height"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=17.0)
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, n_particles=8)
