@@ -306,10 +306,15 @@ def inverse(model: Model, v, how: str = "refined"):
     have produced v under the GPDM's observation model (`gpdm.invert`). The RVM
     averages over its relevance vectors and lands between training poses; the
     refinement inverts the GPDM's own map (see the README's Table 1 notes)."""
+    x, _ = rvm.predict(model.inverse_map, v)
+    return _refined(model, v, x, how)
+
+
+def _refined(model: Model, v, x_rvm, how: str):
+    """f^-1(v) (d,) from the RVM's prediction x_rvm (d,) of descriptor v (D,) (`inverse`)."""
     if how not in INVERSES:
         raise ValueError(f"inverse must be one of {INVERSES}, got {how!r}")
-    x, _ = rvm.predict(model.inverse_map, v)
-    return gpdm.invert(model.gpdm, v, x) if how == "refined" else x
+    return gpdm.invert(model.gpdm, v, x_rvm) if how == "refined" else x_rvm
 
 
 def _pose_from_latent(model: Model, x):
@@ -453,7 +458,8 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         theta_step = jnp.where(state.lost, train_step, tracked_step)
     theta_step = jnp.where(valid, theta_step, state.theta_step)
     v = V[theta_step]
-    x_in = inverse(model, v, tracker.inverse)
+    x_rvm, _ = rvm.predict(model.inverse_map, v)
+    x_in = _refined(model, v, x_rvm, tracker.inverse)
 
     if tracker.method in ("M4", "M5"):
         particles, log_ratio = propose(model, params, state, k_seed, x_in, valid)
@@ -463,9 +469,8 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
                                                        params.penalty_const)
             # f^-1 of each carved descriptor: the RVM's, shifted by what the refinement
             # moved f^-1 of the hull's own descriptor (no shift with inverse="rvm").
-            x_rvm, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(
-                jnp.concatenate([v[None], v_carved]))
-            x_theta = x_rvm[1:] + (x_in - x_rvm[0])
+            x_carved, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
+            x_theta = x_carved + (x_in - x_rvm)
             loglik = (-jnp.sum((x_theta - particles) ** 2, 1) / params.nu
                       + jnp.log(c + 1e-30) - jnp.log(penalty))
         else:
