@@ -172,12 +172,13 @@ def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
 
 _hull_descriptor = eqx.filter_jit(descriptor.hull_descriptors)
 _dense_count = eqx.filter_jit(lambda p, hull: jnp.sum(carve.to_dense(p, hull)))
+_inverse_all = eqx.filter_jit(lambda m, V, how: jax.vmap(lambda v: tracker.inverse(m, v, how))(V))
 
 
 def _detect(m: model.Model, V, how: str):
     """Descriptors (N, D) -> f^-1 latents (N, d) (`tracker.inverse`, `how`), M3 angles
     (N, J), M1 angles (N, J)."""
-    X = jax.jit(jax.vmap(lambda v: tracker.inverse(m, v, how)))(jnp.asarray(V, jnp.float32))
+    X = _inverse_all(m, jnp.asarray(V, jnp.float32), how)
     Z, _ = jax.vmap(lambda x: rvm.predict(m.pose_map, x))(X)
     A3 = jax.vmap(lambda z: pca.inverse(m.pose_pca, z))(Z)
     A1, _ = jax.vmap(lambda v: rvm.predict(m.direct_map, v))(jnp.asarray(V, jnp.float32))
