@@ -28,12 +28,10 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
    `ess_threshold * n_particles` (else the weights carry over), then the next frame's
    predictive prior: a Gaussian around mu_X (7) of each particle, of variance
    sigma_n^2 + process_noise^2 (the GPDM's learned dynamics noise, its prediction
-   x_t ~ N(mu_X, sigma_n^2 I) at the training points, plus an extra diffusion) and
-   tempo_spread^2 |s|^2 along the particle's step s = mu_X(x) - x (the step played at
-   a rate of std tempo_spread around 1: subjects move faster or slower than the
-   training subject; the paper shifts by (7) and names no noise; sigma_n ranks
-   motions by how unpredictable they are: 0.02-0.03 on the default clips, 0.14 on a
-   punch), with the particles drawn from it.
+   x_t ~ N(mu_X, sigma_n^2 I) at the training points, plus an extra diffusion; the
+   paper shifts by (7) and names no noise; sigma_n ranks motions by how
+   unpredictable they are: 0.02-0.03 on the default clips, 0.14 on a punch), with
+   the particles drawn from it.
 
 Our addition to the paper (`propose`): a share `detection_fraction` of each frame's
 particles is drawn around f^-1(v) instead of from the dynamics, and the prior lets
@@ -115,8 +113,7 @@ class TrackerParams(NamedTuple):
     detection proposal), detection_fraction (share of the particles drawn around
     f^-1 of each frame's hull, in [0, 1]), jump_probability (prior probability per
     frame that the pose leaves the dynamics for where they carry the last frame's
-    f^-1, in [0, 1]), tempo_spread (std of the playback rate of each frame's step of
-    the dynamics around 1: the spread along the step mu_X(x) - x, >= 0)."""
+    f^-1, in [0, 1])."""
 
     nu: jax.Array
     w_particle: jax.Array
@@ -127,7 +124,6 @@ class TrackerParams(NamedTuple):
     seed_spread: jax.Array
     detection_fraction: jax.Array
     jump_probability: jax.Array
-    tempo_spread: jax.Array
 
 
 def default_params() -> TrackerParams:
@@ -135,15 +131,12 @@ def default_params() -> TrackerParams:
     not the paper's 10: sigma_V^2 of our unit-variance observation kernel lies in
     [0, 1], so with w = 10 the carving (9) could move r_vh by at most 1 - e^-0.1 =
     9.5 % of the gap (0.15 % at f^-1 of the studio's hulls) and did nothing; 0.1 was
-    chosen on validation subjects, as was tempo_spread = 0.3 (test subjects play a
-    motion faster or slower than the training subject; see the README's Table 1
-    notes)."""
+    chosen on validation subjects (see the README's Table 1 notes)."""
     f = lambda v: jnp.asarray(v, jnp.float32)
     return TrackerParams(nu=f(0.07), w_particle=f(1.0), w_input=f(0.1),
                          penalty_const=f(0.1), process_noise=f(0.05),
                          ess_threshold=f(0.5), seed_spread=f(0.1),
-                         detection_fraction=f(0.1), jump_probability=f(1e-4),
-                         tempo_spread=f(0.3))
+                         detection_fraction=f(0.1), jump_probability=f(1e-4))
 
 
 _FRACTIONS = ("ess_threshold", "detection_fraction", "jump_probability")
@@ -170,7 +163,7 @@ def parse_params(overrides: str) -> tuple[TrackerParams, dict]:
     for name, value in pairs.items():
         if name in _FRACTIONS:
             ok, need = 0 <= value <= 1, "lie in [0, 1]"
-        elif name in ("process_noise", "tempo_spread"):
+        elif name == "process_noise":
             ok, need = value >= 0, "be >= 0"
         else:
             ok, need = value > 0, "be positive"
@@ -183,10 +176,9 @@ def parse_params(overrides: str) -> tuple[TrackerParams, dict]:
 
 class TrackerState(NamedTuple):
     """key; particles (P, d) latent points drawn for this frame from the predictive
-    prior, the Gaussian mixture sum_j w_j N(x; prior_means_j, prior_spread^2 I +
-    tempo_spread^2 s_j s_j^T) with prior_means (P, d), log-weights log_weights (P,)
-    (normalised), prior_spread () latent std and prior_steps s (P, d), each
-    component's step of the dynamics (zero for a seeded prior); last_input (d,) f^-1 of the last usable hull; theta_step () int32
+    prior, the Gaussian mixture sum_j w_j N(x; prior_means_j, prior_spread^2 I) with
+    prior_means (P, d), log-weights log_weights (P,) (normalised) and prior_spread ()
+    latent std; last_input (d,) f^-1 of the last usable hull; theta_step () int32
     index of the last orientation candidate; lost () bool: re-seed and search the
     full circle at the next good frame."""
 
@@ -195,7 +187,6 @@ class TrackerState(NamedTuple):
     prior_means: jax.Array
     log_weights: jax.Array
     prior_spread: jax.Array
-    prior_steps: jax.Array
     last_input: jax.Array
     theta_step: jax.Array
     lost: jax.Array
@@ -349,7 +340,6 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
                          prior_means=jnp.zeros((P, d), jnp.float32),
                          log_weights=jnp.full(P, -jnp.log(P), jnp.float32),
                          prior_spread=jnp.asarray(params.seed_spread, jnp.float32),
-                         prior_steps=jnp.zeros((P, d), jnp.float32),
                          last_input=jnp.zeros(d, jnp.float32),
                          theta_step=jnp.int32(0), lost=jnp.bool_(True))
     if first_silhouettes is None:
@@ -383,8 +373,7 @@ def _seeded(state, params, x_in, seeds):
     P = seeds.shape[0]
     return state._replace(particles=seeds, prior_means=jnp.broadcast_to(x_in, seeds.shape),
                           log_weights=jnp.full(P, -jnp.log(P), seeds.dtype),
-                          prior_spread=jnp.asarray(params.seed_spread, seeds.dtype),
-                          prior_steps=jnp.zeros_like(seeds))
+                          prior_spread=jnp.asarray(params.seed_spread, seeds.dtype))
 
 
 def _log_gaussian(x, mean, spread):
@@ -392,16 +381,6 @@ def _log_gaussian(x, mean, spread):
     d = x.shape[-1]
     return (-0.5 * jnp.sum((x - mean) ** 2, -1) / spread**2
             - d * jnp.log(spread) - 0.5 * d * jnp.log(2 * jnp.pi))
-
-
-def _log_component(x, mean, spread, step, tempo_spread):
-    """log N(x; mean, spread^2 I + tempo_spread^2 step step^T) of points (..., d), the
-    dynamics' component around mean (..., d) whose step (..., d) is played at a rate
-    of std tempo_spread (); by the matrix determinant lemma and Sherman-Morrison."""
-    along = tempo_spread**2 * jnp.sum(step**2, -1)
-    projection = jnp.sum((x - mean) * step, -1)
-    correction = 0.5 * tempo_spread**2 * projection**2 / (spread**2 * (spread**2 + along))
-    return _log_gaussian(x, mean, spread) + correction - 0.5 * jnp.log1p(along / spread**2)
 
 
 def visual_hull_constraint(v, f, c, c_in, penalty_const):
@@ -444,8 +423,7 @@ def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in,
     drawn = jax.random.uniform(k_detect, (P,)) < detect
     particles = jnp.where(drawn[:, None], around_input, prior.particles)
 
-    log_n = _log_component(particles[:, None], prior.prior_means[None], prior.prior_spread,
-                           prior.prior_steps[None], params.tempo_spread)
+    log_n = _log_gaussian(particles[:, None], prior.prior_means[None], prior.prior_spread)
     dynamics = jax.scipy.special.logsumexp(prior.log_weights[None] + log_n, axis=1)
     uniform = jax.scipy.special.logsumexp(log_n, axis=1) - jnp.log(P)
     eps = params.jump_probability
@@ -505,19 +483,16 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         ess = 1.0 / jnp.sum(weights ** 2)
         # Predict the next frame: resample when the effective sample size is low, then
         # each particle's component is mu_X (7) of it, spread by the GPDM's dynamics
-        # noise plus process_noise, and along its step by the playback rate's spread.
+        # noise plus process_noise.
         idx = _systematic_resample(k_resample, jax.lax.stop_gradient(log_w), P)
         do_resample = ess < params.ess_threshold * P
         ancestors = jnp.where(do_resample, idx, jnp.arange(P))
         means = jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles[ancestors])
-        steps = means - particles[ancestors]
         spread = jnp.sqrt(params.process_noise**2 + gpdm.dynamics_noise(model.gpdm))
         noise = jax.random.normal(k_noise, particles.shape, particles.dtype)
-        rate = jax.random.normal(jax.random.fold_in(k_noise, 1), (P, 1), particles.dtype)
-        new_prior = state._replace(
-            particles=means + spread * noise + params.tempo_spread * rate * steps,
-            prior_means=means, log_weights=jnp.where(do_resample, -jnp.log(P), log_w),
-            prior_spread=spread.astype(particles.dtype), prior_steps=steps)
+        new_prior = state._replace(particles=means + spread * noise, prior_means=means,
+                                   log_weights=jnp.where(do_resample, -jnp.log(P), log_w),
+                                   prior_spread=spread.astype(particles.dtype))
     else:
         ess = jnp.float32(P)
         new_prior = state

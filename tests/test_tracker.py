@@ -155,18 +155,15 @@ def test_parse_params_overrides_defaults_and_rejects_bad_pairs():
             tracker.parse_params(bad)
 
 
-@pytest.mark.parametrize("extra, tempo", [(0.0, 0.0), (0.05, 0.0), (0.05, 0.5)])
-def test_particles_move_by_the_gpdm_dynamics_noise_plus_process_noise(extra, tempo, trained,
-                                                                       test_seq):
-    """From particles all at one training latent point x0, the next frame's predictive
-    prior is centred on mu_X(x0) with the GPDM's learned dynamics noise variance plus
-    process_noise^2, plus tempo_spread^2 along the step mu_X(x0) - x0, and its
-    particles scatter so."""
+@pytest.mark.parametrize("extra", [0.0, 0.05])
+def test_particles_move_by_the_gpdm_dynamics_noise_plus_process_noise(extra, trained, test_seq):
+    """From particles all at one training latent point, the next frame's predictive
+    prior is centred on mu_X with the GPDM's learned dynamics noise variance plus
+    process_noise^2, and its particles scatter so."""
     _, m, _ = trained
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
                               body_height=test_seq.subject.height, n_particles=512)
     params = tracker.default_params()._replace(process_noise=jnp.float32(extra),
-                                               tempo_spread=jnp.float32(tempo),
                                                detection_fraction=jnp.float32(0.0))
     frame = test_seq.frame_silhouettes(0)
     x0 = m.gpdm.X[10]
@@ -175,45 +172,20 @@ def test_particles_move_by_the_gpdm_dynamics_noise_plus_process_noise(extra, tem
     new, est = tracker.step_jit(tr, params, state, jnp.asarray(frame))
     assert bool(est.valid)
     centre = np.asarray(gpdm.mu_X(m.gpdm, x0))
-    step = centre - np.asarray(x0)
     expected = float(m.gpdm.dyn.kernel.noise()) + extra**2
     np.testing.assert_allclose(np.asarray(new.prior_means), np.broadcast_to(centre, (512, 6)),
                                atol=1e-5)
-    np.testing.assert_allclose(np.asarray(new.prior_steps), np.broadcast_to(step, (512, 6)),
-                               atol=1e-5)
     assert float(new.prior_spread) ** 2 == pytest.approx(expected, rel=1e-5)
     moved = np.asarray(new.particles, np.float64) - centre
-    cov = expected * np.eye(6) + tempo**2 * np.outer(step, step)
-    assert np.all(np.abs(moved.mean(0)) < 4 * np.sqrt(np.diag(cov) / len(moved)))
-    # 512 samples: each direction's variance within +-6.3 % at 1 sigma; 20 % is 3 sigma
-    u = step / np.linalg.norm(step)
-    assert np.var(moved @ u) == pytest.approx(u @ cov @ u, rel=0.2)
-    across = moved - np.outer(moved @ u, u)
-    assert np.sum(np.var(across, 0)) == pytest.approx(5 * expected, rel=0.1)
-
-
-def test_dynamics_component_density_matches_scipy_multivariate_normal():
-    """The tempo-spread component N(mean, spread^2 I + tempo^2 s s^T), by the
-    determinant lemma, against scipy's density with the full covariance."""
-    from scipy.stats import multivariate_normal
-    rng = np.random.default_rng(4)
-    d, spread, tempo = 6, 0.07, 0.4
-    mean, step = rng.normal(size=d), rng.normal(size=d) * 0.5
-    x = mean + rng.normal(size=(20, d)) * 0.3
-    got = tracker._log_component(jnp.asarray(x, jnp.float32), jnp.asarray(mean, jnp.float32),
-                                 jnp.float32(spread), jnp.asarray(step, jnp.float32),
-                                 jnp.float32(tempo))
-    cov = spread**2 * np.eye(d) + tempo**2 * np.outer(step, step)
-    np.testing.assert_allclose(np.asarray(got), multivariate_normal(mean, cov).logpdf(x),
-                               rtol=1e-4)
+    assert np.abs(moved.mean(0)).max() < 4 * np.sqrt(expected / len(moved))
+    assert np.var(moved) == pytest.approx(expected, rel=0.1)     # 3072 samples: +-2.6 %
 
 
 def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
     """Weighted by exp(log p - log q), the proposed particles (a share drawn around
     f^-1, broad enough to cover the jump target) estimate the prior's first two
     moments in closed form: a mixture of the three-centre predictive prior (weight
-    1 - eps; each centre with its own step, spread along it by tempo_spread) and the
-    jump target N(mu_X(last_input), (seed_spread^2 + spread^2) I)."""
+    1 - eps) and the jump target N(mu_X(last_input), (seed_spread^2 + spread^2) I)."""
     _, m, _ = trained
     P, d = 3000, m.latent_dim
     rng = np.random.default_rng(0)
@@ -221,22 +193,18 @@ def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
     comp = rng.integers(0, 3, P)
     log_w = np.log(np.array([0.6, 0.3, 0.1])[comp])
     log_w -= np.log(np.exp(log_w).sum())
-    spread, seed_spread, tempo = 0.2, 1.0, 0.5
-    means, steps = centres[comp], 0.4 * rng.normal(size=(3, d)).astype(np.float32)[comp]
-    rate = rng.normal(size=(P, 1))
+    spread, seed_spread = 0.2, 1.0
+    means = centres[comp]
     last_input = m.train_latent[5]
     state = tracker.TrackerState(
-        key=jax.random.key(0), particles=jnp.asarray(
-            means + spread * rng.normal(size=(P, d)) + tempo * rate * steps, jnp.float32),
+        key=jax.random.key(0), particles=jnp.asarray(means + spread * rng.normal(size=(P, d))),
         prior_means=jnp.asarray(means), log_weights=jnp.asarray(log_w, jnp.float32),
-        prior_spread=jnp.float32(spread), prior_steps=jnp.asarray(steps),
-        last_input=last_input, theta_step=jnp.int32(0),
+        prior_spread=jnp.float32(spread), last_input=last_input, theta_step=jnp.int32(0),
         lost=jnp.bool_(False))
     eps, share = 0.2, 0.3
     params = tracker.default_params()._replace(jump_probability=jnp.float32(eps),
                                                detection_fraction=jnp.float32(share),
-                                               seed_spread=jnp.float32(seed_spread),
-                                               tempo_spread=jnp.float32(tempo))
+                                               seed_spread=jnp.float32(seed_spread))
     target = np.asarray(gpdm.mu_X(m.gpdm, last_input), np.float64)
     x_in = jnp.asarray(target + 0.1, jnp.float32)
     x, log_ratio = tracker.propose(m, params, state, jax.random.key(3), x_in, jnp.bool_(True))
@@ -246,7 +214,7 @@ def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
     w /= w.sum()
     jump_var = seed_spread**2 + spread**2
     truth = (1 - eps) * (np.exp(log_w) @ means) + eps * target
-    second = ((1 - eps) * (np.exp(log_w) @ (means**2 + spread**2 + tempo**2 * steps**2))
+    second = ((1 - eps) * (np.exp(log_w) @ (means**2 + spread**2))
               + eps * (target**2 + jump_var))
     ess = 1 / np.sum(w**2)
     for estimate, expected, var in [(w @ x, truth, second - truth**2),
