@@ -172,17 +172,20 @@ def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
 
 _hull_descriptor = eqx.filter_jit(descriptor.hull_descriptors)
 _dense_count = eqx.filter_jit(lambda p, hull: jnp.sum(carve.to_dense(p, hull)))
-_inverse_all = eqx.filter_jit(lambda m, V, how: jax.vmap(lambda v: tracker.inverse(m, v, how))(V))
+
+
+@eqx.filter_jit
+def _detect_batch(m: model.Model, V, how: str):
+    def one(v):
+        x = tracker.inverse(m, v, how)
+        return x, tracker.pose_from_latent(m, x), rvm.predict(m.direct_map, v)[0]
+    return jax.vmap(one)(V)
 
 
 def _detect(m: model.Model, V, how: str):
     """Descriptors (N, D) -> f^-1 latents (N, d) (`tracker.inverse`, `how`), M3 angles
-    (N, J), M1 angles (N, J)."""
-    X = _inverse_all(m, jnp.asarray(V, jnp.float32), how)
-    Z, _ = jax.vmap(lambda x: rvm.predict(m.pose_map, x))(X)
-    A3 = jax.vmap(lambda z: pca.inverse(m.pose_pca, z))(Z)
-    A1, _ = jax.vmap(lambda v: rvm.predict(m.direct_map, v))(jnp.asarray(V, jnp.float32))
-    return np.asarray(X), np.asarray(A3), np.asarray(A1)
+    (N, J), M1 angles (N, J); one compiled call per shape and `how`."""
+    return tuple(np.asarray(a) for a in _detect_batch(m, jnp.asarray(V, jnp.float32), how))
 
 
 def _nearest(X, ref):

@@ -317,7 +317,7 @@ def _refined(model: Model, v, x_rvm, how: str):
     return gpdm.invert(model.gpdm, v, x_rvm) if how == "refined" else x_rvm
 
 
-def _pose_from_latent(model: Model, x):
+def pose_from_latent(model: Model, x):
     """Volume latent (d,) -> joint angles (J,) through the pose RVM and PCA."""
     z, _ = rvm.predict(model.pose_map, x)
     return pca.inverse(model.pose_pca, z)
@@ -479,7 +479,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         log_w = log_w - jax.scipy.special.logsumexp(log_w)
         weights = jnp.exp(log_w)
         latent = weights @ particles
-        angles = _pose_from_latent(model, latent)
+        angles = pose_from_latent(model, latent)
         ess = 1.0 / jnp.sum(weights ** 2)
         # Predict the next frame: resample when the effective sample size is low, then
         # each particle's component is mu_X (7) of it, spread by the GPDM's dynamics
@@ -504,7 +504,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
             z, _ = rvm.predict(model.pca_pose_map, u)
             angles, latent = pca.inverse(model.pose_pca, z), x_in
         else:
-            angles, latent = _pose_from_latent(model, x_in), x_in
+            angles, latent = pose_from_latent(model, x_in), x_in
 
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
     new_state = new_prior._replace(key=key, last_input=jnp.where(valid, x_in, state.last_input),
