@@ -79,6 +79,7 @@ def test_step_gradient_in_hyperparameters_matches_finite_differences(trained, te
     state = tracker.init(tr, base, jax.random.key(0), test_seq.frame_silhouettes(0))
     truth = jnp.asarray(test_seq.joint_angles[:3])
 
+    @jax.jit
     def loss(log_nu, log_noise):
         p = base._replace(nu=jnp.exp(log_nu), process_noise=jnp.exp(log_noise))
         _, est = tracker.track(tr, p, state, frames)
