@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,7 +62,7 @@ def test_empty_frame_mid_sequence_is_survived_and_recovered(trained, test_seq):
 def test_scan_over_packed_sequence_equals_python_loop(trained, test_seq):
     _, m, _ = trained
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
-                              body_height=test_seq.subject.height, n_particles=32)
+                              body_height=test_seq.subject.height, n_particles=64)
     params = tracker.default_params()
     frames = [test_seq.frame_silhouettes(t) for t in range(6)]
     loop = _run(tr, params, test_seq, frames)
@@ -230,7 +231,7 @@ def test_a_cloud_locked_far_off_is_recovered_by_the_detection_proposal(trained, 
     the jump prior; without them the cloud has to travel there (~5 frames)."""
     _, m, _ = trained
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M4",
-                              body_height=test_seq.subject.height, n_particles=128)
+                              body_height=test_seq.subject.height, n_particles=64)
     frames = [jnp.asarray(test_seq.frame_silhouettes(t)) for t in range(test_seq.n_frames)]
     detect = tracker.with_method(tr, "M3")
 
@@ -293,10 +294,16 @@ def test_the_default_carving_share_is_substantial_where_the_papers_w_is_inert(tr
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=test_seq.subject.height)
     w_default = float(tracker.default_params().w_input)
     shares = {w_default: [], 10.0: []}
-    for t in range(0, test_seq.n_frames, 4):
-        V, valid, _ = tracker._observe(tr, jnp.asarray(test_seq.frame_silhouettes(t)))
+
+    @eqx.filter_jit
+    def input_variance(silhouettes):
+        V, valid, _ = tracker._observe(tr, silhouettes)
         k = tracker._choose_orientation(tr, tracker._training_scores(tr, V), True, 0)
-        s2 = float(gpdm.sigma2_V(m.gpdm, tracker.inverse(m, V[k], tr.inverse)))
+        return gpdm.sigma2_V(m.gpdm, tracker.inverse(m, V[k], tr.inverse)), valid
+
+    for t in range(0, test_seq.n_frames, 4):
+        s2, valid = input_variance(jnp.asarray(test_seq.frame_silhouettes(t)))
+        s2 = float(s2)
         assert valid and 0.0 <= s2 <= 1.0
         for w, share in shares.items():
             share.append(1 - np.exp(-s2 / w))
@@ -315,7 +322,8 @@ def test_overflowing_carving_lists_are_flagged_per_frame_and_warned(trained, tes
                               body_height=test_seq.subject.height, max_partial=short,
                               max_coarse=2048, max_tests=16384)   # the others at their defaults
     default_plan = carve.plan(test_seq.rig, test_seq.grid)
-    need = np.array([int(carve.carve(default_plan, jnp.asarray(test_seq.frame_silhouettes(t))).n_partial)
+    carve_jit = eqx.filter_jit(carve.carve)
+    need = np.array([int(carve_jit(default_plan, jnp.asarray(test_seq.frame_silhouettes(t))).n_partial)
                      for t in range(test_seq.n_frames)])
     assert (need > short).any() and (need <= short).any()
     with pytest.warns(UserWarning, match="overflowed the carving lists"):
