@@ -5,7 +5,8 @@ a test subject's silhouettes, 8 cameras at 1024x768, 10 mm voxels, 256 particles
 4 orientation candidates per azimuth bin; the same for the 4-camera subset, and for
 a batch of sequences stepped together with `jax.vmap`.
 
-    python experiments/bench_step.py [--model FILE] [--inverse refined|rvm] [--repeats 30]
+    python experiments/bench_step.py [--model FILE] [--inverse refined|rvm]
+        [--likelihood adaptive|fixed] [--repeats 30]
         [--batch 4] [--json]
 """
 
@@ -25,9 +26,10 @@ from jaxvh import model as jmodel
 from jaxvh.cameras import FOUR_OF_EIGHT
 
 
-def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch, inverse):
+def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch, inverse,
+              likelihood):
     tr = tracker.make_tracker(m, rig, grid, method=method, body_height=height,
-                              n_particles=particles, inverse=inverse)
+                              n_particles=particles, inverse=inverse, likelihood=likelihood)
     params = tracker.default_params()
     state = tracker.init(tr, params, jax.random.key(0), frames[0])
     sil = jnp.asarray(frames[1])
@@ -76,6 +78,8 @@ def main():
     ap.add_argument("--particles", type=int, default=256)
     ap.add_argument("--inverse", default="refined", choices=tracker.INVERSES,
                     help="f^-1 (rvm: the paper's RVM alone)")
+    ap.add_argument("--likelihood", default="adaptive", choices=tracker.LIKELIHOODS,
+                    help="M4/M5's likelihood width (fixed: the paper's nu)")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--json", action="store_true")
@@ -90,11 +94,12 @@ def main():
     frames = [test.frame_silhouettes(t) for t in range(test.n_frames)]
     h = float(test.subject.height)
     r8 = bench_rig(m, test.rig, test.grid, frames, h, args.method, args.particles,
-                   args.repeats, args.batch, args.inverse)
+                   args.repeats, args.batch, args.inverse, args.likelihood)
     four = list(FOUR_OF_EIGHT)
     r4 = bench_rig(m, test.rig.subset(four), test.grid, [f[four] for f in frames], h,
-                   args.method, args.particles, args.repeats, 1, args.inverse)
+                   args.method, args.particles, args.repeats, 1, args.inverse, args.likelihood)
     result = {"device": str(jax.devices()[0]), "method": args.method, "inverse": args.inverse,
+              "likelihood": args.likelihood,
               "particles": args.particles, "image": f"{test.rig.width}x{test.rig.height}",
               "grid_voxels": test.grid.n_voxels, "voxel_mm": test.grid.voxel_size * 1e3,
               "fps_8cam": r8["fps"], "fps_4cam": r4["fps"],
@@ -111,7 +116,8 @@ def main():
     if "batch" in r8:
         rows += [(f"vmapped batch of {r8['batch']}: ms per step", r8["batch_step_ms"]),
                  ("  frames per second, all sequences", r8["batch_fps_total"])]
-    report(f"bench_step on {result['device']}: {args.method} (f^-1 {args.inverse}), "
+    report(f"bench_step on {result['device']}: {args.method} (f^-1 {args.inverse}, "
+           f"likelihood {args.likelihood}), "
            f"{args.particles} particles, "
            f"{result['image']}, {result['grid_voxels']} voxels of {result['voxel_mm']:.0f} mm",
            rows, result, args.json)

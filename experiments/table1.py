@@ -81,6 +81,9 @@ def parse_args(argv):
     ap.add_argument("--inverse", default="refined", choices=tracker.INVERSES,
                     help="f^-1: the RVM refined on the GPDM's map (default), or the RVM alone "
                          "(the paper's)")
+    ap.add_argument("--likelihood", default="adaptive", choices=tracker.LIKELIHOODS,
+                    help="M4/M5's likelihood width: set per frame from f^-1's least-squares "
+                         "variance (default), or the paper's fixed nu")
     ap.add_argument("--params", default="",
                     help="tracker hyperparameter overrides, e.g. process_noise=0.2,nu=0.07")
     ap.add_argument("--diagnose-every", type=int, default=10,
@@ -261,7 +264,8 @@ def run(args) -> dict:
         return hashlib.sha1(json.dumps(
             [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS],
              args.inverse]
-            + ([values, args.particles, args.filter_seed] if meth in ("M4", "M5") else []),
+            + ([values, args.particles, args.filter_seed, args.likelihood]
+               if meth in ("M4", "M5") else []),
             sort_keys=True).encode()).hexdigest()[:8]
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
                          "first_subject": args.first_subject, "frames": args.frames,
@@ -269,6 +273,7 @@ def run(args) -> dict:
                          "seed": args.seed, "filter_seed": args.filter_seed,
                          "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles, "inverse": args.inverse,
+                         "likelihood": args.likelihood,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
                          "body_height": "the test subject's (given)",
@@ -288,7 +293,8 @@ def run(args) -> dict:
         result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
                                            for c, p in plans.items()}
         base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
-                                   n_particles=args.particles, inverse=args.inverse)
+                                   n_particles=args.particles, inverse=args.inverse,
+                                   likelihood=args.likelihood)
                 for c in args.cameras}
         per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
         diags = []

@@ -104,6 +104,9 @@ def track(
     particles: int = typer.Option(256, help="particles (M4, M5)"),
     inverse: str = typer.Option("refined", help="f^-1: refined (the RVM refined on the GPDM's "
                                                "map) or rvm (the paper's)"),
+    likelihood: str = typer.Option("adaptive", help="likelihood width of M4/M5: adaptive (set "
+                                                    "per frame from f^-1's least-squares "
+                                                    "variance) or fixed (the paper's nu)"),
     body_height: float = typer.Option(0.0, help="subject height m (0: estimate it from "
                                                 "the visual hulls of the first frames)"),
     seed: int = typer.Option(0, help="seed of the particle filter"),
@@ -135,7 +138,7 @@ def track(
     spread = np.unique(np.linspace(0, seq.n_frames - 1, min(30, seq.n_frames)).astype(int))
     try:
         tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
-                                  inverse=inverse,
+                                  inverse=inverse, likelihood=likelihood,
                                   sample_silhouettes=(seq.frame_silhouettes(t) for t in spread))
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None

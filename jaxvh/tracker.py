@@ -21,8 +21,10 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
    (`gpdm.invert`), and for the carved descriptors the RVM's prediction of each,
    shifted by what the refinement moved f^-1(v); `inverse="rvm"` is the paper's
    RVM alone;
-6. log-likelihoods -|x_i^theta - x_i|^2 / nu + log c(x_i) - log P_i, plus the log
-   importance ratio prior / proposal of each particle (below);
+6. log-likelihoods -|x_i^theta - x_i|^2 / nu_t + log c(x_i) - log P_i, plus the log
+   importance ratio prior / proposal of each particle (below); the width nu_t is
+   the paper's fixed nu (`likelihood="fixed"`) or, by default ("adaptive"), set per
+   frame from how well the hull determines f^-1 (`likelihood_width`);
 7. the weighted mean of the particles -> RVM -> pose latent -> PCA inverse -> angles;
 8. systematic resampling when the effective sample size falls under
    `ess_threshold * n_particles` (else the weights carry over), then the next frame's
@@ -50,7 +52,7 @@ f^-1, keeps the orientation and marks the track lost; the next good frame re-see
 the particles around f^-1 of its descriptor, with a full-circle orientation search.
 No NaN arises: weights live in log space and every ratio has a floor.
 
-Gradients: the step is differentiable in the continuous parameters (nu, w, C^p,
+Gradients: the step is differentiable in the continuous parameters (nu or nu_scale, w, C^p,
 process noise, through reparameterised noise). The orientation is a discrete argmax
 and resampling and the choice of the particles drawn around f^-1 pick indices; all
 are constants for the gradient (the resampled particles keep their pathwise
@@ -80,13 +82,16 @@ from jaxvh.model import Model
 METHODS = ("M1", "M2", "M3", "M4", "M5")
 ORIENTATIONS = ("training", "particles")
 INVERSES = ("refined", "rvm")
+LIKELIHOODS = ("adaptive", "fixed")
+MIN_LIKELIHOOD_WIDTH = 1e-4  # floor of the adaptive nu_t, latent units^2 (a hull explained exactly)
 
 
 class Tracker(eqx.Module):
     """A model ready to track with one rig: the carving plan, the subject's height
     body_height () m, and the static settings of the step (orientation: how M4/M5
     find theta-hat, one of ORIENTATIONS; inverse: how f^-1 is computed, one of
-    INVERSES, see `inverse`)."""
+    INVERSES, see `inverse`; likelihood: M4/M5's likelihood width, one of
+    LIKELIHOODS, see `likelihood_width`)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -98,6 +103,7 @@ class Tracker(eqx.Module):
     min_surface: int = eqx.field(static=True, default=50)
     orientation: str = eqx.field(static=True, default="training")
     inverse: str = eqx.field(static=True, default="refined")
+    likelihood: str = eqx.field(static=True, default="adaptive")
 
     @property
     def n_candidates(self) -> int:
@@ -106,7 +112,8 @@ class Tracker(eqx.Module):
 
 class TrackerParams(NamedTuple):
     """Continuous hyperparameters (arrays, differentiable): nu (likelihood width,
-    latent units squared), w_particle / w_input (reliability weights of (10)),
+    latent units squared, with likelihood="fixed"), nu_scale (with "adaptive": nu_t is
+    2 nu_scale times the least-squares variance of f^-1, `likelihood_width`), w_particle / w_input (reliability weights of (10)),
     penalty_const (C^p of (8), radius units / H), process_noise (latent std per
     frame, added to the GPDM's dynamics noise), ess_threshold (fraction of
     n_particles), seed_spread (latent std of re-seeded particles and of the
@@ -124,10 +131,15 @@ class TrackerParams(NamedTuple):
     seed_spread: jax.Array
     detection_fraction: jax.Array
     jump_probability: jax.Array
+    nu_scale: jax.Array
+
+
+NU_SCALE = 15.0
 
 
 def default_params() -> TrackerParams:
-    """The paper's nu = 0.07 and w_particle = 1, and ours for the rest. w_input = 0.1,
+    """The paper's nu = 0.07 and w_particle = 1, and ours for the rest (nu_scale chosen
+    on validation subjects, see the README's Table 1 notes). w_input = 0.1,
     not the paper's 10: sigma_V^2 of our unit-variance observation kernel lies in
     [0, 1], so with w = 10 the carving (9) could move r_vh by at most 1 - e^-0.1 =
     9.5 % of the gap (0.15 % at f^-1 of the studio's hulls) and did nothing; 0.1 was
@@ -136,7 +148,8 @@ def default_params() -> TrackerParams:
     return TrackerParams(nu=f(0.07), w_particle=f(1.0), w_input=f(0.1),
                          penalty_const=f(0.1), process_noise=f(0.05),
                          ess_threshold=f(0.5), seed_spread=f(0.1),
-                         detection_fraction=f(0.1), jump_probability=f(1e-4))
+                         detection_fraction=f(0.1), jump_probability=f(1e-4),
+                         nu_scale=f(NU_SCALE))
 
 
 _FRACTIONS = ("ess_threshold", "detection_fraction", "jump_probability")
@@ -196,7 +209,8 @@ class Estimate(NamedTuple):
     """joint_angles (J,) degrees; latent (d,) volume latent; theta () rad, the rotation
     that turns the hull into the body's own heading (heading = -theta); valid () bool
     (the hull was usable); ess () effective sample size; overflow () bool (a carving
-    list overflowed: raise its size in the plan)."""
+    list overflowed: raise its size in the plan); likelihood_width () nu_t latent
+    units^2 (M4, M5; 0 for M1-M3)."""
 
     joint_angles: jax.Array
     latent: jax.Array
@@ -204,13 +218,15 @@ class Estimate(NamedTuple):
     valid: jax.Array
     ess: jax.Array
     overflow: jax.Array
+    likelihood_width: jax.Array
 
 
 def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5",
                  body_height: float | None = None, n_particles: int = 256,
                  subdivisions: int = 4, window: int = 8, min_surface: int = 50,
                  orientation: str = "training", inverse: str = "refined",
-                 sample_silhouettes=None, **plan_options) -> Tracker:
+                 likelihood: str = "adaptive", sample_silhouettes=None,
+                 **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
     sample_silhouettes: frames (each (C, H, W) bool) to size the carving's fixed cell
@@ -221,13 +237,15 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
         raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     if inverse not in INVERSES:
         raise ValueError(f"inverse must be one of {INVERSES}, got {inverse!r}")
+    if likelihood not in LIKELIHOODS:
+        raise ValueError(f"likelihood must be one of {LIKELIHOODS}, got {likelihood!r}")
     if n_particles < 1 or subdivisions < 1 or window < 0:
         raise ValueError("n_particles and subdivisions must be >= 1 and window >= 0")
     p = carve.plan(rig, grid, **plan_options)
     if sample_silhouettes is not None:
         p = carve.sized_for(p, sample_silhouettes)
     tracker = Tracker(model, p, jnp.float32(model.body_height), method, n_particles,
-                      subdivisions, window, min_surface, orientation, inverse)
+                      subdivisions, window, min_surface, orientation, inverse, likelihood)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -315,6 +333,36 @@ def _refined(model: Model, v, x_rvm, how: str):
     if how not in INVERSES:
         raise ValueError(f"inverse must be one of {INVERSES}, got {how!r}")
     return gpdm.invert(model.gpdm, v, x_rvm) if how == "refined" else x_rvm
+
+
+def inverse_variance(model: Model, v, x_in):
+    """The least-squares variance () per latent dimension, latent units^2, of f^-1(v) =
+    x_in (d,) as the minimiser of |W (v - mu_V(x))|^2 for the descriptor v (D,):
+    s^2 tr((J^T J)^-1) / d, with J (D, d) the Jacobian of W mu_V at x_in and s^2 =
+    |W (v - mu_V(x_in))|^2 / (D - d) the residual variance (the classical covariance
+    of a nonlinear least-squares estimate). A hull the GPDM explains badly (phantom
+    volume, clothing unlike the training subject's) or a pose the descriptor barely
+    moves with gives a large one."""
+    w = jnp.exp(model.gpdm.log_w)
+    J = jax.jacfwd(lambda x: w * gpdm.mu_V(model.gpdm, x))(x_in)
+    D, d = J.shape
+    s2 = jnp.sum((w * (v - gpdm.mu_V(model.gpdm, x_in))) ** 2) / (D - d)
+    return s2 * jnp.trace(jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))) / d
+
+
+def likelihood_width(tracker: Tracker, params: TrackerParams, v, x_in):
+    """nu_t () latent units^2 of this frame's likelihood exp(-|x^theta - x|^2 / nu_t),
+    given the hull's descriptor v (D,) and f^-1(v) = x_in (d,). "fixed": the paper's
+    nu. "adaptive": 2 nu_scale `inverse_variance(v, x_in)`, a Gaussian likelihood whose
+    variance per dimension is nu_scale times that of f^-1 (the residuals of the
+    descriptor bins are correlated, so the least-squares variance alone is too
+    small), floored at MIN_LIKELIHOOD_WIDTH: sharp where the hull pins the pose down
+    (tight clothing, many cameras), broad where it does not, so that the dynamics
+    carry the track there."""
+    if tracker.likelihood == "fixed":
+        return params.nu
+    width = 2 * params.nu_scale * inverse_variance(tracker.model, v, x_in)
+    return jnp.maximum(jnp.where(jnp.isfinite(width), width, params.nu), MIN_LIKELIHOOD_WIDTH)
 
 
 def pose_from_latent(model: Model, x):
@@ -462,6 +510,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     x_in = _refined(model, v, x_rvm, tracker.inverse)
 
     if tracker.method in ("M4", "M5"):
+        nu = likelihood_width(tracker, params, v, x_in)
         particles, log_ratio = propose(model, params, state, k_seed, x_in, valid)
         f, c = f_of(particles), c_all(particles)
         if tracker.method == "M5":
@@ -471,10 +520,10 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
             # moved f^-1 of the hull's own descriptor (no shift with inverse="rvm").
             x_carved, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
             x_theta = x_carved + (x_in - x_rvm)
-            loglik = (-jnp.sum((x_theta - particles) ** 2, 1) / params.nu
+            loglik = (-jnp.sum((x_theta - particles) ** 2, 1) / nu
                       + jnp.log(c + 1e-30) - jnp.log(penalty))
         else:
-            loglik = -jnp.sum((x_in - particles) ** 2, 1) / params.nu + jnp.log(c + 1e-30)
+            loglik = -jnp.sum((x_in - particles) ** 2, 1) / nu + jnp.log(c + 1e-30)
         log_w = log_ratio + jnp.where(valid, loglik, 0.0)
         log_w = log_w - jax.scipy.special.logsumexp(log_w)
         weights = jnp.exp(log_w)
@@ -494,7 +543,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
                                    log_weights=jnp.where(do_resample, -jnp.log(P), log_w),
                                    prior_spread=spread.astype(particles.dtype))
     else:
-        ess = jnp.float32(P)
+        ess, nu = jnp.float32(P), jnp.float32(0.0)
         new_prior = state
         if tracker.method == "M1":
             angles, _ = rvm.predict(model.direct_map, v)
@@ -509,7 +558,8 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
     new_state = new_prior._replace(key=key, last_input=jnp.where(valid, x_in, state.last_input),
                                    theta_step=theta_step, lost=~valid)
-    return new_state, Estimate(angles, latent, theta, valid, ess, overflow)
+    return new_state, Estimate(angles, latent, theta, valid, ess, overflow,
+                               jnp.asarray(nu, jnp.float32))
 
 
 _step_compiled = eqx.filter_jit(step)

@@ -7,7 +7,9 @@ from jaxvh.cli import app
 
 @pytest.mark.parametrize("option, value, message", [("--cameras", "3", "must divide 8"),
                                                     ("--inverse", "lookup",
-                                                     "inverse must be one of")])
+                                                     "inverse must be one of"),
+                                                    ("--likelihood", "wide",
+                                                     "likelihood must be one of")])
 def test_track_refuses_a_bad_option(tmp_path, trained, option, value, message):
     model.save(trained[1], tmp_path / "m.npz")
     path = tmp_path / "seq.npz"

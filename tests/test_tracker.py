@@ -1,3 +1,5 @@
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -81,12 +83,12 @@ def test_step_gradient_in_hyperparameters_matches_finite_differences(trained, te
     truth = jnp.asarray(test_seq.joint_angles[:3])
 
     @jax.jit
-    def loss(log_nu, log_noise):
-        p = base._replace(nu=jnp.exp(log_nu), process_noise=jnp.exp(log_noise))
+    def loss(log_nu_scale, log_noise):
+        p = base._replace(nu_scale=jnp.exp(log_nu_scale), process_noise=jnp.exp(log_noise))
         _, est = tracker.track(tr, p, state, frames)
         return jnp.mean((est.joint_angles - truth) ** 2)
 
-    args = (jnp.log(base.nu), jnp.log(base.process_noise))
+    args = (jnp.log(base.nu_scale), jnp.log(base.process_noise))
     g = jax.grad(loss, argnums=(0, 1))(*args)
     assert all(np.isfinite(float(x)) for x in g) and any(abs(float(x)) > 0 for x in g)
     check_grads(loss, args, order=1, modes=("rev",), eps=1e-2, atol=0.05, rtol=0.05)
@@ -125,6 +127,8 @@ def test_bad_tracker_settings_are_rejected(trained, test_seq):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, inverse="lookup")
     with pytest.raises(ValueError, match="inverse"):
         tracker.inverse(m, m.train_descriptors[0], "lookup")
+    with pytest.raises(ValueError, match="likelihood"):
+        tracker.make_tracker(m, test_seq.rig, test_seq.grid, likelihood="wide")
     with pytest.raises(ValueError, match="body_height"):
         tracker.make_tracker(m, test_seq.rig, test_seq.grid, body_height=17.0)
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, n_particles=8)
@@ -151,6 +155,7 @@ def test_parse_params_overrides_defaults_and_rejects_bad_pairs():
     for bad, match in [("nu", "name=<finite number>"), ("nu=abc", "name=<finite number>"),
                        ("nu=inf", "name=<finite number>"), ("speed=2", "unknown tracker"),
                        ("nu=0", "nu must be positive"), ("process_noise=-0.1", "be >= 0"),
+                       ("nu_scale=0", "nu_scale must be positive"),
                        ("detection_fraction=1.5", r"detection_fraction must lie in \[0, 1\]"),
                        ("jump_probability=-0.01", "jump_probability must lie in")]:
         with pytest.raises(ValueError, match=match):
@@ -228,10 +233,15 @@ def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
 def test_a_cloud_locked_far_off_is_recovered_by_the_detection_proposal(trained, test_seq):
     """Particles moved to the training latent point farthest from the track (~3 latent
     units) are back near f^-1 of the hulls at the next frame with the proposal and
-    the jump prior; without them the cloud has to travel there (~5 frames)."""
+    the jump prior; without them the cloud has to travel there (~5 frames). With the
+    paper's fixed nu: the adaptive width of this small model (60 training frames) is
+    0.3-2.5, as broad as that of walking seen by 4 cameras in Table 1 (median 0.71),
+    and so broad a likelihood leaves a far cloud too much weight for a handover in one
+    frame."""
     _, m, _ = trained
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M4",
-                              body_height=test_seq.subject.height, n_particles=64)
+                              body_height=test_seq.subject.height, n_particles=64,
+                              likelihood="fixed")
     frames = [jnp.asarray(test_seq.frame_silhouettes(t)) for t in range(test_seq.n_frames)]
     detect = tracker.with_method(tr, "M3")
 
@@ -255,6 +265,46 @@ def test_a_cloud_locked_far_off_is_recovered_by_the_detection_proposal(trained, 
                                                 jump_probability=jnp.float32(0.0)))
     mixed = distance_to_detection(base)
     assert mixed[:3].max() < 0.5 * plain[:3].min(), (mixed, plain)
+
+
+def test_inverse_variance_is_the_spread_of_f_inverse_under_observation_noise(trained):
+    """Oracle: Monte Carlo. Descriptors v = mu_V(x0) + noise of std sigma / w_k in bin k
+    (the GPDM's observation model), each inverted by the refined f^-1: the spread of
+    those inverses per latent dimension is what `inverse_variance` estimates from one
+    v (the least-squares covariance s^2 (J^T J)^-1, its mean diagonal)."""
+    _, m, _ = trained
+    x0 = m.train_latent[20]
+    w = jnp.exp(m.gpdm.log_w)
+    sigma = 0.02
+    noise = jax.random.normal(jax.random.key(0), (400, w.shape[0])) * sigma / w
+    V = gpdm.mu_V(m.gpdm, x0) + noise
+    X = jax.vmap(lambda v: gpdm.invert(m.gpdm, v, x0))(V)
+    estimates = jax.vmap(lambda v, x: tracker.inverse_variance(m, v, x))(V, X)
+    empirical = float(jnp.mean(jnp.var(X, axis=0)))
+    assert float(jnp.median(estimates)) == pytest.approx(empirical, rel=0.2)
+    # Noise doubled: variance four times.
+    X2 = jax.vmap(lambda v: gpdm.invert(m.gpdm, v, x0))(gpdm.mu_V(m.gpdm, x0) + 2 * noise)
+    assert float(jnp.mean(jnp.var(X2, axis=0))) == pytest.approx(4 * empirical, rel=0.2)
+
+
+def test_adaptive_likelihood_width_scales_the_inverse_variance_and_fixed_is_the_papers(
+        trained, test_seq):
+    _, m, _ = trained
+    v = m.train_descriptors[7] + 0.05
+    x = tracker.inverse(m, v)
+    params = tracker.default_params()
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid)
+    assert tr.likelihood == "adaptive"
+    widths = {how: float(tracker.likelihood_width(dataclasses.replace(tr, likelihood=how),
+                                                  params, v, x))
+              for how in tracker.LIKELIHOODS}
+    assert widths["fixed"] == pytest.approx(float(params.nu))
+    assert widths["adaptive"] == pytest.approx(
+        2 * float(params.nu_scale) * float(tracker.inverse_variance(m, v, x)), rel=1e-5)
+    # A training descriptor, explained exactly: the floor, not zero.
+    x_train = tracker.inverse(m, m.train_descriptors[7])
+    exact = float(tracker.likelihood_width(tr, params, m.train_descriptors[7], x_train))
+    assert tracker.MIN_LIKELIHOOD_WIDTH <= exact < widths["adaptive"]
 
 
 def test_visual_hull_constraint_carves_and_penalises_as_equations_8_and_9():
