@@ -377,7 +377,8 @@ def markdown(result: dict) -> str:
              f"Subjects {first}..{last} x {cfg['frames']} frames per motion (training "
              f"subject 0 x {cfg.get('train_frames', cfg['frames'])} frames), seed "
              f"{cfg['seed']} (particle filters: {cfg.get('filter_seed', cfg['seed'])}), "
-             f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}; clips "
+             f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
+             f"width {cfg.get('likelihood', 'fixed')}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
              + f"; tracker params {cfg['params']} (overrides: {cfg['param_overrides'] or 'none'}).",
              ""]
