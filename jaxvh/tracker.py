@@ -111,16 +111,16 @@ class Tracker(eqx.Module):
 
 
 class TrackerParams(NamedTuple):
-    """Continuous hyperparameters (arrays, differentiable): nu (likelihood width,
-    latent units squared, with likelihood="fixed"), nu_scale (with "adaptive": nu_t is
-    2 nu_scale times the least-squares variance of f^-1, `likelihood_width`), w_particle / w_input (reliability weights of (10)),
-    penalty_const (C^p of (8), radius units / H), process_noise (latent std per
-    frame, added to the GPDM's dynamics noise), ess_threshold (fraction of
-    n_particles), seed_spread (latent std of re-seeded particles and of the
-    detection proposal), detection_fraction (share of the particles drawn around
-    f^-1 of each frame's hull, in [0, 1]), jump_probability (prior probability per
-    frame that the pose leaves the dynamics for where they carry the last frame's
-    f^-1, in [0, 1])."""
+    """Continuous hyperparameters (arrays, differentiable): nu (likelihood width, latent
+    units squared, with likelihood="fixed"), nu_scale (with "adaptive": nu_t is 2
+    nu_scale times the least-squares variance of f^-1, `likelihood_width`),
+    w_particle / w_input (reliability weights of (10)), penalty_const (C^p of (8),
+    radius units / H), process_noise (latent std per frame, added to the GPDM's
+    dynamics noise), ess_threshold (fraction of n_particles), seed_spread (latent
+    std of re-seeded particles and of the detection proposal), detection_fraction
+    (share of the particles drawn around f^-1 of each frame's hull, in [0, 1]),
+    jump_probability (prior probability per frame that the pose leaves the dynamics
+    for where they carry the last frame's f^-1, in [0, 1])."""
 
     nu: jax.Array
     w_particle: jax.Array
@@ -134,7 +134,7 @@ class TrackerParams(NamedTuple):
     nu_scale: jax.Array
 
 
-NU_SCALE = 15.0
+NU_SCALE = 15.0  # chosen on validation subjects 6-7 among 5, 15, 45, 135 (README, Table 1)
 
 
 def default_params() -> TrackerParams:
