@@ -344,9 +344,14 @@ def inverse_variance(model: Model, v, x_in):
     volume, clothing unlike the training subject's) or a pose the descriptor barely
     moves with gives a large one."""
     w = jnp.exp(model.gpdm.log_w)
-    J = jax.jacfwd(lambda x: w * gpdm.mu_V(model.gpdm, x))(x_in)
+
+    def weighted_mean(x):  # (W mu_V(x), the same as aux): one pass gives both J and mu
+        m = w * gpdm.mu_V(model.gpdm, x)
+        return m, m
+
+    J, w_mu = jax.jacfwd(weighted_mean, has_aux=True)(x_in)
     D, d = J.shape
-    s2 = jnp.sum((w * (v - gpdm.mu_V(model.gpdm, x_in))) ** 2) / (D - d)
+    s2 = jnp.sum((w * v - w_mu) ** 2) / (D - d)
     return s2 * jnp.trace(jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))) / d
 
 
