@@ -88,9 +88,14 @@ class Model(eqx.Module):
 
 def heading(root_rotation) -> np.ndarray:
     """(T, 3, 3) pelvis axes (columns forward, left, up) -> (T,) heading, radians
-    counter-clockwise from +x of the forward axis projected on the floor."""
-    fwd = np.asarray(root_rotation)[:, :, 0]
-    return np.arctan2(fwd[:, 1], fwd[:, 0])
+    counter-clockwise from +x: the twist about the vertical of the swing-twist
+    decomposition R = R_z(heading) S, S a rotation about a horizontal axis, which is
+    2 atan2(q_z, q_w) = atan2(R_10 - R_01, R_00 + R_11). It is the yaw of the forward
+    axis projected on the floor when the pelvis only pitches or only rolls, and,
+    unlike that projection, it stays defined when the forward axis points up or down
+    (a spin's deep bend; singular only for a pelvis upside down)."""
+    R = np.asarray(root_rotation)
+    return np.arctan2(R[:, 1, 0] - R[:, 0, 1], R[:, 0, 0] + R[:, 1, 1])
 
 
 _descriptor_jit = jax.jit(descriptor.descriptor, static_argnames=("config", "soft"))

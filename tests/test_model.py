@@ -19,6 +19,26 @@ def test_training_descriptors_are_normalised_and_smooth_in_time():
     assert np.linalg.norm(V[1] - V[0]) < np.linalg.norm(W[0] - V[0])
 
 
+def test_heading_is_the_twist_about_the_vertical_even_with_the_forward_axis_vertical():
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(0)
+    psi = rng.uniform(-np.pi, np.pi, 200)
+    # Oracle: R = R_z(psi) S with S a rotation by up to 179 degrees about a random
+    # horizontal axis (scipy builds both), whose twist about z is psi by construction.
+    axis_angle = rng.uniform(0, 2 * np.pi, 200)
+    swing = np.radians(rng.uniform(0, 179, 200))
+    rotvec = swing[:, None] * np.stack([np.cos(axis_angle), np.sin(axis_angle),
+                                        np.zeros(200)], 1)
+    R = (Rotation.from_euler("z", psi[:, None]) * Rotation.from_rotvec(rotvec)).as_matrix()
+    np.testing.assert_allclose(np.angle(np.exp(1j * (model.heading(R) - psi))), 0, atol=1e-9)
+    # With a pure pitch it is the yaw of the forward axis on the floor, also at a pitch
+    # of 89.9 degrees, where that projection is 0.002 long.
+    R = Rotation.from_euler("ZY", np.stack([psi, np.radians(rng.uniform(-89.9, 89.9, 200))],
+                                           1)).as_matrix()
+    fwd = R[:, :, 0]
+    np.testing.assert_allclose(model.heading(R), np.arctan2(fwd[:, 1], fwd[:, 0]), atol=1e-9)
+
+
 def test_train_summary_and_maps(trained):
     seq, m, summary = trained
     assert summary["latent_dim"] == 6 and summary["frames"] == 60
