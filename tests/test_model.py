@@ -31,8 +31,8 @@ def test_heading_is_the_twist_about_the_vertical_even_with_the_forward_axis_vert
                                         np.zeros(200)], 1)
     R = (Rotation.from_euler("z", psi[:, None]) * Rotation.from_rotvec(rotvec)).as_matrix()
     np.testing.assert_allclose(np.angle(np.exp(1j * (model.heading(R) - psi))), 0, atol=1e-9)
-    # With a pure pitch it is the yaw of the forward axis on the floor, also at a pitch
-    # of 89.9 degrees, where that projection is 0.002 long.
+    # With a pure pitch it is the yaw of the forward axis on the floor, at pitches up to
+    # 89.9 degrees too, where that projection is down to 0.002 long.
     R = Rotation.from_euler("ZY", np.stack([psi, np.radians(rng.uniform(-89.9, 89.9, 200))],
                                            1)).as_matrix()
     fwd = R[:, :, 0]
