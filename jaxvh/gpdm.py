@@ -209,16 +209,37 @@ def sigma2_V(model: GPDM, x: jax.Array) -> jax.Array:
     return model.obs.variance(x)
 
 
+def _weighted_residual(model: GPDM, x: jax.Array, v: jax.Array) -> jax.Array:
+    """W (v - mu_V(x)), the residual that `invert` minimises; (d,), (D,) -> (D,)."""
+    return jnp.exp(model.log_w) * (v - mu_V(model, x))
+
+
 def invert(model: GPDM, v: jax.Array, x0: jax.Array, max_steps: int = 50) -> jax.Array:
     """The latent point most likely to have produced v under the observation model,
     argmin_x |W (v - mu_V(x))|^2 (its noise has variance sigma^2 / w_k^2 in dimension
     k): optimistix's Levenberg-Marquardt from x0 (its last iterate when max_steps run
     out; x0 should it not be finite); (D,), (d,) -> (d,)."""
-    w = jnp.exp(model.log_w)
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
-    sol = optx.least_squares(lambda x, target: w * (target - mu_V(model, x)), solver, x0,
-                             args=v, max_steps=max_steps, throw=False)
+    sol = optx.least_squares(lambda x, target: _weighted_residual(model, x, target), solver,
+                             x0, args=v, max_steps=max_steps, throw=False)
     return jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, x0)
+
+
+def invert_variance(model: GPDM, v: jax.Array, x: jax.Array) -> jax.Array:
+    """The least-squares variance () per latent dimension, latent units^2, of x (d,) =
+    `invert`(v) for the descriptor v (D,): s^2 tr((J^T J)^-1) / d, with J (D, d) the
+    Jacobian of the weighted residual W (v - mu_V(x)) and s^2 = |W (v - mu_V(x))|^2 /
+    (D - d) the residual variance (the classical covariance of a nonlinear
+    least-squares estimate). A descriptor the GPDM explains badly or a pose the
+    descriptor barely moves with gives a large one."""
+    def residual(x):  # (residual, residual as aux): one pass gives both J and it
+        r = _weighted_residual(model, x, v)
+        return r, r
+
+    J, r = jax.jacfwd(residual, has_aux=True)(x)
+    D, d = J.shape
+    s2 = jnp.sum(r ** 2) / (D - d)
+    return s2 * jnp.trace(jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))) / d
 
 
 def mu_X(model: GPDM, x: jax.Array) -> jax.Array:

@@ -335,30 +335,10 @@ def _refined(model: Model, v, x_rvm, how: str):
     return gpdm.invert(model.gpdm, v, x_rvm) if how == "refined" else x_rvm
 
 
-def inverse_variance(model: Model, v, x_in):
-    """The least-squares variance () per latent dimension, latent units^2, of f^-1(v) =
-    x_in (d,) as the minimiser of |W (v - mu_V(x))|^2 for the descriptor v (D,):
-    s^2 tr((J^T J)^-1) / d, with J (D, d) the Jacobian of W mu_V at x_in and s^2 =
-    |W (v - mu_V(x_in))|^2 / (D - d) the residual variance (the classical covariance
-    of a nonlinear least-squares estimate). A hull the GPDM explains badly (phantom
-    volume, clothing unlike the training subject's) or a pose the descriptor barely
-    moves with gives a large one."""
-    w = jnp.exp(model.gpdm.log_w)
-
-    def weighted_mean(x):  # (W mu_V(x), the same as aux): one pass gives both J and mu
-        m = w * gpdm.mu_V(model.gpdm, x)
-        return m, m
-
-    J, w_mu = jax.jacfwd(weighted_mean, has_aux=True)(x_in)
-    D, d = J.shape
-    s2 = jnp.sum((w * v - w_mu) ** 2) / (D - d)
-    return s2 * jnp.trace(jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))) / d
-
-
 def likelihood_width(tracker: Tracker, params: TrackerParams, v, x_in):
     """nu_t () latent units^2 of this frame's likelihood exp(-|x^theta - x|^2 / nu_t),
     given the hull's descriptor v (D,) and f^-1(v) = x_in (d,). "fixed": the paper's
-    nu. "adaptive": 2 nu_scale `inverse_variance(v, x_in)`, a Gaussian likelihood whose
+    nu. "adaptive": 2 nu_scale `gpdm.invert_variance(v, x_in)`, a Gaussian likelihood whose
     variance per dimension is nu_scale times that of f^-1 (the residuals of the
     descriptor bins are correlated, so the least-squares variance alone is too
     small), floored at MIN_LIKELIHOOD_WIDTH: sharp where the hull pins the pose down
@@ -366,7 +346,7 @@ def likelihood_width(tracker: Tracker, params: TrackerParams, v, x_in):
     carry the track there."""
     if tracker.likelihood == "fixed":
         return params.nu
-    width = 2 * params.nu_scale * inverse_variance(tracker.model, v, x_in)
+    width = 2 * params.nu_scale * gpdm.invert_variance(tracker.model.gpdm, v, x_in)
     return jnp.maximum(jnp.where(jnp.isfinite(width), width, params.nu), MIN_LIKELIHOOD_WIDTH)
 
 

@@ -160,3 +160,23 @@ def test_gpdm_invert_keeps_the_start_for_a_non_finite_descriptor(fitted):
     x0 = model.X[5]
     v = jnp.asarray(V[5], jnp.float32).at[0].set(jnp.nan)
     np.testing.assert_array_equal(gpdm.invert(model, v, x0), x0)
+
+
+def test_invert_variance_is_the_spread_of_f_inverse_under_observation_noise(trained):
+    """Oracle: Monte Carlo. Descriptors v = mu_V(x0) + noise of std sigma / w_k in bin k
+    (the GPDM's observation model), each inverted by the refined f^-1: the spread of
+    those inverses per latent dimension is what `gpdm.invert_variance` estimates from one
+    v (the least-squares covariance s^2 (J^T J)^-1, its mean diagonal)."""
+    _, m, _ = trained
+    x0 = m.train_latent[20]
+    w = jnp.exp(m.gpdm.log_w)
+    sigma = 0.02
+    noise = jax.random.normal(jax.random.key(0), (400, w.shape[0])) * sigma / w
+    V = gpdm.mu_V(m.gpdm, x0) + noise
+    X = jax.vmap(lambda v: gpdm.invert(m.gpdm, v, x0))(V)
+    estimates = jax.vmap(lambda v, x: gpdm.invert_variance(m.gpdm, v, x))(V, X)
+    empirical = float(jnp.mean(jnp.var(X, axis=0)))
+    assert float(jnp.median(estimates)) == pytest.approx(empirical, rel=0.2)
+    # Noise doubled: variance four times.
+    X2 = jax.vmap(lambda v: gpdm.invert(m.gpdm, v, x0))(gpdm.mu_V(m.gpdm, x0) + 2 * noise)
+    assert float(jnp.mean(jnp.var(X2, axis=0))) == pytest.approx(4 * empirical, rel=0.2)

@@ -267,27 +267,7 @@ def test_a_cloud_locked_far_off_is_recovered_by_the_detection_proposal(trained, 
     assert mixed[:3].max() < 0.5 * plain[:3].min(), (mixed, plain)
 
 
-def test_inverse_variance_is_the_spread_of_f_inverse_under_observation_noise(trained):
-    """Oracle: Monte Carlo. Descriptors v = mu_V(x0) + noise of std sigma / w_k in bin k
-    (the GPDM's observation model), each inverted by the refined f^-1: the spread of
-    those inverses per latent dimension is what `inverse_variance` estimates from one
-    v (the least-squares covariance s^2 (J^T J)^-1, its mean diagonal)."""
-    _, m, _ = trained
-    x0 = m.train_latent[20]
-    w = jnp.exp(m.gpdm.log_w)
-    sigma = 0.02
-    noise = jax.random.normal(jax.random.key(0), (400, w.shape[0])) * sigma / w
-    V = gpdm.mu_V(m.gpdm, x0) + noise
-    X = jax.vmap(lambda v: gpdm.invert(m.gpdm, v, x0))(V)
-    estimates = jax.vmap(lambda v, x: tracker.inverse_variance(m, v, x))(V, X)
-    empirical = float(jnp.mean(jnp.var(X, axis=0)))
-    assert float(jnp.median(estimates)) == pytest.approx(empirical, rel=0.2)
-    # Noise doubled: variance four times.
-    X2 = jax.vmap(lambda v: gpdm.invert(m.gpdm, v, x0))(gpdm.mu_V(m.gpdm, x0) + 2 * noise)
-    assert float(jnp.mean(jnp.var(X2, axis=0))) == pytest.approx(4 * empirical, rel=0.2)
-
-
-def test_adaptive_likelihood_width_scales_the_inverse_variance_and_fixed_is_the_papers(
+def test_adaptive_likelihood_width_scales_the_invert_variance_and_fixed_is_the_papers(
         trained, test_seq):
     _, m, _ = trained
     v = m.train_descriptors[7] + 0.05
@@ -300,7 +280,7 @@ def test_adaptive_likelihood_width_scales_the_inverse_variance_and_fixed_is_the_
               for how in tracker.LIKELIHOODS}
     assert widths["fixed"] == pytest.approx(float(params.nu))
     assert widths["adaptive"] == pytest.approx(
-        2 * float(params.nu_scale) * float(tracker.inverse_variance(m, v, x)), rel=1e-5)
+        2 * float(params.nu_scale) * float(gpdm.invert_variance(m.gpdm, v, x)), rel=1e-5)
     # A training descriptor, explained exactly: the floor, not zero.
     x_train = tracker.inverse(m, m.train_descriptors[7])
     exact = float(tracker.likelihood_width(tr, params, m.train_descriptors[7], x_train))
