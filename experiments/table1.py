@@ -257,13 +257,15 @@ def run(args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     params = args.tracker_params
     # Tracks are cached under a tag of what they depend on: the model file and the
-    # carving lists' sizes, f^-1, and for M4/M5 the particles and the hyperparameters'
-    # values (the detection methods use neither).
+    # carving lists' sizes, f^-1, the orientation's rival parameters, and for M4/M5
+    # the particles and the other hyperparameters' values (the detection methods use
+    # neither).
     values = {k: float(v) for k, v in params._asdict().items()}
+    rival = [values["rival_decay"], values["rival_margin"]]
     def tag_of(meth, model_digest, plan):
         return hashlib.sha1(json.dumps(
             [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS],
-             args.inverse]
+             args.inverse, rival]
             + ([values, args.particles, args.filter_seed, args.likelihood]
                if meth in ("M4", "M5") else []),
             sort_keys=True).encode()).hexdigest()[:8]

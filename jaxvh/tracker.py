@@ -11,8 +11,12 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
    candidates of the last orientation (over the full circle at the first frame and
    whenever the track was lost) maximising the normalised cross-correlation with the
    nearest training descriptor (`orientation="training"`, the default, as M1-M3 do),
-   or, the paper's step 3, its reliability-weighted sum over the f(x_i)
-   (`orientation="particles"`; it drifts: see the README's Table 1 notes);
+   or, the paper's step 3, its reliability-weighted mean over the f(x_i)
+   (`orientation="particles"`; it drifts: see the README's Table 1 notes). Ours: the
+   best candidate outside the window is a rival, and theta-hat jumps to it once its
+   evidence, the decayed sum of how far it beat the window's best frame by frame,
+   exceeds `rival_margin` (a front-back flip of the first frame is undone after a
+   few frames that tell front from back; one ambiguous frame moves nothing);
 4. v = v^theta-hat;
 5. per particle: carving (9) of v's radius half where r_rv < r_vh, penalty (8), and
    f^-1 of each carved descriptor (`visual_hull_constraint`); c(f^-1(v)) of the
@@ -120,7 +124,10 @@ class TrackerParams(NamedTuple):
     std of re-seeded particles and of the detection proposal), detection_fraction
     (share of the particles drawn around f^-1 of each frame's hull, in [0, 1]),
     jump_probability (prior probability per frame that the pose leaves the dynamics
-    for where they carry the last frame's f^-1, in [0, 1])."""
+    for where they carry the last frame's f^-1, in [0, 1]), rival_decay (the factor
+    per frame of the rival orientation's evidence, in [0, 1]) and rival_margin (the
+    evidence, in cross-correlation units, at which theta-hat jumps to the rival; the
+    two steer a discrete choice: no gradient flows through them)."""
 
     nu: jax.Array
     w_particle: jax.Array
@@ -132,9 +139,12 @@ class TrackerParams(NamedTuple):
     detection_fraction: jax.Array
     jump_probability: jax.Array
     nu_scale: jax.Array
+    rival_decay: jax.Array
+    rival_margin: jax.Array
 
 
 NU_SCALE = 15.0  # chosen on validation subjects 6-7 among 5, 15, 45, 135 (README, Table 1)
+RIVAL_DECAY, RIVAL_MARGIN = 0.9, 0.02   # validation subjects 6-7 (README, Table 1)
 
 
 def default_params() -> TrackerParams:
@@ -149,10 +159,11 @@ def default_params() -> TrackerParams:
                          penalty_const=f(0.1), process_noise=f(0.05),
                          ess_threshold=f(0.5), seed_spread=f(0.1),
                          detection_fraction=f(0.1), jump_probability=f(1e-4),
-                         nu_scale=f(NU_SCALE))
+                         nu_scale=f(NU_SCALE), rival_decay=f(RIVAL_DECAY),
+                         rival_margin=f(RIVAL_MARGIN))
 
 
-_FRACTIONS = ("ess_threshold", "detection_fraction", "jump_probability")
+_FRACTIONS = ("ess_threshold", "detection_fraction", "jump_probability", "rival_decay")
 
 
 def parse_params(overrides: str) -> tuple[TrackerParams, dict]:
@@ -192,8 +203,9 @@ class TrackerState(NamedTuple):
     prior, the Gaussian mixture sum_j w_j N(x; prior_means_j, prior_spread^2 I) with
     prior_means (P, d), log-weights log_weights (P,) (normalised) and prior_spread ()
     latent std; last_input (d,) f^-1 of the last usable hull; theta_step () int32
-    index of the last orientation candidate; lost () bool: re-seed and search the
-    full circle at the next good frame."""
+    index of the last orientation candidate; rival_evidence () the decayed sum of
+    how far the best candidate outside the window beat the best inside it; lost ()
+    bool: re-seed and search the full circle at the next good frame."""
 
     key: jax.Array
     particles: jax.Array
@@ -202,6 +214,7 @@ class TrackerState(NamedTuple):
     prior_spread: jax.Array
     last_input: jax.Array
     theta_step: jax.Array
+    rival_evidence: jax.Array
     lost: jax.Array
 
 
@@ -309,13 +322,23 @@ def _training_scores(tracker: Tracker, V):
     return jnp.max(jax.vmap(lambda v: jax.vmap(lambda t: _ncc(v, t))(train))(V), axis=1)
 
 
-def _choose_orientation(tracker: Tracker, scores, lost, prev_step):
-    """Index of the best of the candidates' scores (T,): over the full circle when
-    lost, else within `window` candidates of `prev_step`."""
+def _choose_orientation(tracker: Tracker, params: TrackerParams, scores, lost, prev_step,
+                        evidence):
+    """(index, evidence) of the orientation from the candidates' scores (T,): the best
+    over the full circle when lost; else the best within `window` candidates of
+    `prev_step`, or the rival (the best outside them) once the rival's evidence
+    (rival_decay times the last frame's `evidence`, plus by how much it beats the
+    window's best now) exceeds rival_margin, which resets it."""
     n = tracker.n_candidates
     dist = jnp.abs((jnp.arange(n) - prev_step + n // 2) % n - n // 2)
-    allowed = lost | (dist <= tracker.window)
-    return jnp.argmax(jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
+    inside = dist <= tracker.window
+    best = jnp.argmax(jnp.where(inside, scores, -jnp.inf))
+    rival = jnp.argmax(jnp.where(inside, -jnp.inf, scores))
+    gain = jnp.where(jnp.all(inside), 0.0, scores[rival] - scores[best])
+    evidence = params.rival_decay * evidence + gain
+    switch = evidence > params.rival_margin
+    index = jnp.where(lost, jnp.argmax(scores), jnp.where(switch, rival, best))
+    return index.astype(jnp.int32), jnp.where(lost | switch, 0.0, evidence)
 
 
 def inverse(model: Model, v, how: str = "refined"):
@@ -374,7 +397,8 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
                          log_weights=jnp.full(P, -jnp.log(P), jnp.float32),
                          prior_spread=jnp.asarray(params.seed_spread, jnp.float32),
                          last_input=jnp.zeros(d, jnp.float32),
-                         theta_step=jnp.int32(0), lost=jnp.bool_(True))
+                         theta_step=jnp.int32(0), rival_evidence=jnp.float32(0.0),
+                         lost=jnp.bool_(True))
     if first_silhouettes is None:
         return state
     sil = carve.check_silhouettes(tracker.plan.rig, first_silhouettes)
@@ -383,7 +407,8 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
 
 def _seed(tracker, params, state, silhouettes):
     V, valid, _ = _observe(tracker, silhouettes)
-    step_idx = _choose_orientation(tracker, _training_scores(tracker, V), True, 0)
+    step_idx, _ = _choose_orientation(tracker, params, _training_scores(tracker, V), True, 0,
+                                      state.rival_evidence)
     key, sub = jax.random.split(state.key)
     x_in = inverse(tracker.model, V[step_idx], tracker.inverse)
     seeded = _seeded(state._replace(key=key), params, x_in,
@@ -481,15 +506,16 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     c_all = lambda xs: jax.vmap(lambda x: c_of(x, params.w_particle))(xs)
     # When lost, the orientation comes from the training descriptors and the particles
     # are re-seeded around f^-1 of that view.
-    train_step = _choose_orientation(tracker, _training_scores(tracker, V), state.lost,
-                                     state.theta_step)
-    theta_step = train_step
+    scores = _training_scores(tracker, V)
     if tracker.method in ("M4", "M5") and tracker.orientation == "particles":
         f, c = f_of(state.particles), c_all(state.particles)
-        scores = jax.vmap(lambda v: jnp.sum(c * jax.vmap(lambda g: _ncc(v, g))(f)))(V)
-        tracked_step = _choose_orientation(tracker, scores, state.lost, state.theta_step)
-        theta_step = jnp.where(state.lost, train_step, tracked_step)
+        ncc = jax.vmap(lambda v: jax.vmap(lambda g: _ncc(v, g))(f))(V)
+        tracked = ncc @ c / (jnp.sum(c) + 1e-30)
+        scores = jnp.where(state.lost, scores, tracked)
+    theta_step, evidence = _choose_orientation(tracker, params, scores, state.lost,
+                                               state.theta_step, state.rival_evidence)
     theta_step = jnp.where(valid, theta_step, state.theta_step)
+    evidence = jnp.where(valid, evidence, state.rival_evidence)
     v = V[theta_step]
     x_rvm, _ = rvm.predict(model.inverse_map, v)
     x_in = _refined(model, v, x_rvm, tracker.inverse)
@@ -542,7 +568,8 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
 
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
     new_state = new_prior._replace(key=key, last_input=jnp.where(valid, x_in, state.last_input),
-                                   theta_step=theta_step, lost=~valid)
+                                   theta_step=theta_step, rival_evidence=evidence,
+                                   lost=~valid)
     return new_state, Estimate(angles, latent, theta, valid, ess, overflow,
                                jnp.asarray(nu, jnp.float32))
 

@@ -207,7 +207,7 @@ def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
         key=jax.random.key(0), particles=jnp.asarray(means + spread * rng.normal(size=(P, d))),
         prior_means=jnp.asarray(means), log_weights=jnp.asarray(log_w, jnp.float32),
         prior_spread=jnp.float32(spread), last_input=last_input, theta_step=jnp.int32(0),
-        lost=jnp.bool_(False))
+        rival_evidence=jnp.float32(0.0), lost=jnp.bool_(False))
     eps, share = 0.2, 0.3
     params = tracker.default_params()._replace(jump_probability=jnp.float32(eps),
                                                detection_fraction=jnp.float32(share),
@@ -328,7 +328,8 @@ def test_the_default_carving_share_is_substantial_where_the_papers_w_is_inert(tr
     @eqx.filter_jit
     def input_variance(silhouettes):
         V, valid, _ = tracker._observe(tr, silhouettes)
-        k = tracker._choose_orientation(tr, tracker._training_scores(tr, V), True, 0)
+        k, _ = tracker._choose_orientation(tr, tracker.default_params(),
+                                           tracker._training_scores(tr, V), True, 0, 0.0)
         return gpdm.sigma2_V(m.gpdm, tracker.inverse(m, V[k], tr.inverse)), valid
 
     for t in range(0, test_seq.n_frames, 4):
@@ -375,3 +376,37 @@ def test_orientation_scores_are_the_best_cross_correlation_with_a_training_descr
     assert np.ptp(ncc.max(1)) > 1e-3             # the candidates differ
     np.testing.assert_allclose(np.asarray(tracker._training_scores(tr, V)), ncc.max(1),
                                rtol=1e-5)
+
+
+def test_a_rival_orientation_takes_over_when_its_evidence_passes_the_margin(trained, rig, grid):
+    """Candidates scored 0.95 within the window and 0.95 + g at the rival, 32 steps
+    away, frame after frame: the evidence after k frames is the geometric sum
+    g (1 - gamma^k) / (1 - gamma), so theta-hat jumps at the first k where that exceeds
+    the margin, and never for a g whose limit g / (1 - gamma) stays under it."""
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, rig, grid)
+    n = tr.n_candidates
+    gamma, margin = 0.8, 0.05
+    params = tracker.default_params()._replace(rival_decay=jnp.float32(gamma),
+                                               rival_margin=jnp.float32(margin))
+    choose = jax.jit(lambda s, prev, e: tracker._choose_orientation(tr, params, s, False, prev, e))
+    for gain in (0.004, 0.012, 0.03, 0.2):
+        scores = np.full(n, 0.5, np.float32)
+        scores[[3, 4, 5]] = [0.93, 0.95, 0.94]       # the window's best: 4
+        scores[36] = 0.95 + gain                     # the rival
+        evidence, prev, jumped = 0.0, 4, None
+        for k in range(1, 40):
+            prev, evidence = choose(jnp.asarray(scores), prev, evidence)
+            if int(prev) != 4:
+                jumped = k
+                break
+        geometric = [gain * (1 - gamma**k) / (1 - gamma) for k in range(1, 40)]
+        expected = next((k + 1 for k, e in enumerate(geometric) if e > margin), None)
+        assert jumped == expected and (expected is None) == (gain / (1 - gamma) <= margin)
+        if jumped is not None:
+            assert int(prev) == 36 and float(evidence) == 0.0
+    # A rival that loses adds negative evidence, and the window's best stays.
+    scores = np.full(n, 0.5, np.float32)
+    scores[4], scores[36] = 0.95, 0.9
+    prev, evidence = choose(jnp.asarray(scores), 4, 0.03)
+    assert int(prev) == 4 and np.isclose(float(evidence), gamma * 0.03 - 0.05)
