@@ -410,3 +410,33 @@ def test_a_rival_orientation_takes_over_when_its_evidence_passes_the_margin(trai
     scores[4], scores[36] = 0.95, 0.9
     prev, evidence = choose(jnp.asarray(scores), 4, 0.03)
     assert int(prev) == 4 and np.isclose(float(evidence), gamma * 0.03 - 0.05)
+
+
+def test_a_heading_turned_back_to_front_is_recovered_by_the_rival(trained, test_seq):
+    """The state's orientation turned by 180 degrees after the first frame: with the
+    rival the heading is back (under 30 degrees off the mocap root's) within 12
+    frames (10 on this walk) and stays; with the window alone (a margin no evidence
+    reaches) it stays turned for all 23 frames."""
+    from jaxvh.model import heading
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M1",
+                              body_height=test_seq.subject.height)
+    frames = [jnp.asarray(test_seq.frame_silhouettes(t)) for t in range(test_seq.n_frames)]
+    truth = heading(test_seq.root_rotation)
+
+    def turned_frames(params):
+        state = tracker.init(tr, params, jax.random.key(0), frames[0])
+        state = state._replace(theta_step=(state.theta_step + tr.n_candidates // 2)
+                               % tr.n_candidates, lost=jnp.bool_(False))
+        err = []
+        for t, f in enumerate(frames[1:], 1):
+            state, est = tracker.step_jit(tr, params, state, f)
+            err.append(np.degrees(np.abs((-float(est.theta) - truth[t] + np.pi)
+                                         % (2 * np.pi) - np.pi)))
+        err = np.array(err)
+        return int(np.argmax(err < 30)) if (err < 30).any() else len(err), err
+
+    with_rival, err = turned_frames(tracker.default_params())
+    alone, _ = turned_frames(tracker.default_params()._replace(rival_margin=jnp.float32(1e9)))
+    assert with_rival <= 12 and np.median(err[with_rival:]) < 15, err
+    assert alone == len(err)          # the window alone never turns it back here
