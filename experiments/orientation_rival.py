@@ -71,8 +71,7 @@ def _replay(tr, decay, margin, scores, valid):
     def body(carry, frame):
         prev, evidence, lost = carry
         s, ok = frame
-        k, e = tracker._choose_orientation(tr, params, s, lost, prev, evidence)
-        k, e = jnp.where(ok, k, prev), jnp.where(ok, e, evidence)
+        k, e = tracker._choose_orientation(tr, params, s, lost, prev, evidence, ok)
         return (k, e, ~ok), k
 
     init = (jnp.int32(0), jnp.float32(0.0), jnp.bool_(True))

@@ -323,22 +323,24 @@ def _training_scores(tracker: Tracker, V):
 
 
 def _choose_orientation(tracker: Tracker, params: TrackerParams, scores, lost, prev_step,
-                        evidence):
+                        evidence, valid=True):
     """(index, evidence) of the orientation from the candidates' scores (T,): the best
     over the full circle when lost; else the best within `window` candidates of
     `prev_step`, or the rival (the best outside them) once the rival's evidence
     (rival_decay times the last frame's `evidence`, plus by how much it beats the
-    window's best now) exceeds rival_margin, which resets it."""
+    window's best now) exceeds rival_margin, which resets it. An unusable frame
+    (valid False) keeps `prev_step` and `evidence`."""
     n = tracker.n_candidates
     dist = jnp.abs((jnp.arange(n) - prev_step + n // 2) % n - n // 2)
     inside = dist <= tracker.window
     best = jnp.argmax(jnp.where(inside, scores, -jnp.inf))
     rival = jnp.argmax(jnp.where(inside, -jnp.inf, scores))
     gain = jnp.where(jnp.all(inside), 0.0, scores[rival] - scores[best])
-    evidence = params.rival_decay * evidence + gain
-    switch = evidence > params.rival_margin
+    accrued = params.rival_decay * evidence + gain
+    switch = accrued > params.rival_margin
     index = jnp.where(lost, jnp.argmax(scores), jnp.where(switch, rival, best))
-    return index.astype(jnp.int32), jnp.where(lost | switch, 0.0, evidence)
+    return (jnp.where(valid, index, prev_step).astype(jnp.int32),
+            jnp.where(valid, jnp.where(lost | switch, 0.0, accrued), evidence))
 
 
 def inverse(model: Model, v, how: str = "refined"):
@@ -407,8 +409,7 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
 
 def _seed(tracker, params, state, silhouettes):
     V, valid, _ = _observe(tracker, silhouettes)
-    step_idx, _ = _choose_orientation(tracker, params, _training_scores(tracker, V), True, 0,
-                                      state.rival_evidence)
+    step_idx, _ = _choose_orientation(tracker, params, _training_scores(tracker, V), True, 0, 0.0)
     key, sub = jax.random.split(state.key)
     x_in = inverse(tracker.model, V[step_idx], tracker.inverse)
     seeded = _seeded(state._replace(key=key), params, x_in,
@@ -513,9 +514,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         tracked = ncc @ c / (jnp.sum(c) + 1e-30)
         scores = jnp.where(state.lost, scores, tracked)
     theta_step, evidence = _choose_orientation(tracker, params, scores, state.lost,
-                                               state.theta_step, state.rival_evidence)
-    theta_step = jnp.where(valid, theta_step, state.theta_step)
-    evidence = jnp.where(valid, evidence, state.rival_evidence)
+                                               state.theta_step, state.rival_evidence, valid)
     v = V[theta_step]
     x_rvm, _ = rvm.predict(model.inverse_map, v)
     x_in = _refined(model, v, x_rvm, tracker.inverse)
