@@ -1,14 +1,15 @@
 """The paper's Table 1 on the synthetic studio: RMS joint-angle errors of M1-M5.
 
     python experiments/table1.py [--clips dance=dance_a,exercise=jump,walking=walk]
-        [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--out table1]
+        [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--train-seed S]
+        [--filter-seed S] [--out table1]
         [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
         [--params process_noise=0.2,...]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
-the training sequence (subject 0, `--train-frames` frames, 8 cameras) trains one model
-(cached in OUT/models/), then every test subject 1..S (same seed) is rendered once
+the training sequence (subject 0 of `--train-seed`, by default `--seed`;
+`--train-frames` frames, 8 cameras) trains one model (cached in OUT/models/), then every test subject 1..S (same seed) is rendered once
 with 8 cameras (the 4-camera setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`; a
 count that does not divide 8, e.g. `--cameras 6`, is rendered on its own ring)
 and tracked with every method and camera count (tracks cached in OUT/tracks/, so
@@ -74,6 +75,10 @@ def parse_args(argv):
     ap.add_argument("--filter-seed", type=int, default=None,
                     help="seed of the particle filters' random numbers (default: --seed); "
                          "the studio and the models keep --seed")
+    ap.add_argument("--train-seed", type=int, default=None,
+                    help="seed of the training subject (default: --seed): another draw of "
+                         "the training sequence, and so of the models, before the same test "
+                         "subjects (training chance)")
     ap.add_argument("--out", type=Path, default=Path("table1"))
     ap.add_argument("--methods", default="M1,M2,M3,M4,M5")
     ap.add_argument("--cameras", default="8,4")
@@ -104,6 +109,8 @@ def parse_args(argv):
                  "--diagnose-every >= 0")
     if a.filter_seed is None:
         a.filter_seed = a.seed
+    if a.train_seed is None:
+        a.train_seed = a.seed
     try:
         a.tracker_params, a.params = tracker.parse_params(a.params)
     except ValueError as err:
@@ -273,6 +280,7 @@ def run(args) -> dict:
                          "first_subject": args.first_subject, "frames": args.frames,
                          "train_frames": args.train_frames,
                          "seed": args.seed, "filter_seed": args.filter_seed,
+                         "train_seed": args.train_seed,
                          "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles, "inverse": args.inverse,
                          "likelihood": args.likelihood,
@@ -289,9 +297,9 @@ def run(args) -> dict:
     for motion, clip in args.clips.items():
         clothing = "tight" if motion in TIGHT else "loose"
         m, summary, model_digest = trained_model(out, motion, clip, clothing,
-                                                 args.train_frames, args.seed)
+                                                 args.train_frames, args.train_seed)
         result["training"][motion] = summary
-        plans = sized_plans(clip, clothing, args.train_frames, args.seed, args.cameras)
+        plans = sized_plans(clip, clothing, args.train_frames, args.train_seed, args.cameras)
         result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
                                            for c, p in plans.items()}
         base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
@@ -377,8 +385,9 @@ def markdown(result: dict) -> str:
     first, last = cfg["first_subject"], cfg["first_subject"] + cfg["subjects"] - 1
     lines = ["# Table 1 on the studio: RMS joint-angle error (degrees), ours (paper)", "",
              f"Subjects {first}..{last} x {cfg['frames']} frames per motion (training "
-             f"subject 0 x {cfg.get('train_frames', cfg['frames'])} frames), seed "
-             f"{cfg['seed']} (particle filters: {cfg.get('filter_seed', cfg['seed'])}), "
+             f"subject 0 x {cfg.get('train_frames', cfg['frames'])} frames, seed "
+             f"{cfg.get('train_seed', cfg['seed'])}), seed {cfg['seed']} (particle filters: "
+             f"{cfg.get('filter_seed', cfg['seed'])}), "
              f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
              f"width {cfg.get('likelihood', 'fixed')}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
@@ -467,7 +476,7 @@ def figure7(traces, args, out, path):
     motion = _dance(args)
     clothing = "tight" if motion in TIGHT else "loose"
     m = model.load(out / "models" / f"{motion}-{args.clips[motion]}-{clothing}-f{args.train_frames}"
-                   f"-seed{args.seed}.npz")
+                   f"-seed{args.train_seed}.npz")
     X = np.asarray(m.train_latent)
     c = args.cameras[0]
     subjects = list(range(args.first_subject, args.first_subject + min(args.subjects, 2)))

@@ -1,0 +1,42 @@
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+spec = importlib.util.spec_from_file_location(
+    "table1", Path(__file__).resolve().parent.parent / "experiments" / "table1.py")
+table1 = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(table1)
+
+
+class _Rendered(Exception):
+    """Raised by the stand-in renderer to stop a run at its first rendering."""
+
+
+def test_the_training_and_filter_seeds_follow_seed_unless_set():
+    a = table1.parse_args(["--seed", "3"])
+    assert (a.seed, a.train_seed, a.filter_seed) == (3, 3, 3)
+    a = table1.parse_args(["--seed", "3", "--train-seed", "5", "--filter-seed", "7"])
+    assert (a.seed, a.train_seed, a.filter_seed) == (3, 5, 7)
+
+
+def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
+    """The first sequence a run renders is the training subject 0 of --train-seed; the
+    test subjects keep --seed."""
+    calls = []
+
+    def render(clip, clothing, n_cameras, frames, subject, seed, **kw):
+        calls.append((clip, subject, seed, frames))
+        raise _Rendered
+
+    monkeypatch.setattr(table1.synth, "generate", render)
+    args = table1.parse_args(["--clips", "walking=walk", "--seed", "3", "--train-seed", "5",
+                              "--train-frames", "40", "--out", str(tmp_path)])
+    with pytest.raises(_Rendered):
+        table1.run(args)
+    assert calls == [("walk", 0, 5, 40)]
+
+    calls.clear()
+    with pytest.raises(_Rendered):
+        table1.studio_views("walk", "loose", 10, 1, args.seed, [8])
+    assert calls == [("walk", 1, 3, 10)]
