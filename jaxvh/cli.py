@@ -91,6 +91,9 @@ def train(
     if summary["rvm_full"]:
         typer.echo(f"filled all {m.config.rvm_capacity} slots (TrainConfig.rvm_capacity): "
                    + ", ".join(summary["rvm_full"]))
+    if summary["rvm_singular"]:
+        typer.echo("stopped where the posterior became singular (the targets leave no "
+                   "noise to fit): " + ", ".join(summary["rvm_singular"]))
     typer.echo(f"trained in {summary['seconds']:.1f} s -> {out}")
 
 

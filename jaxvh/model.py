@@ -187,6 +187,7 @@ def train(sequence, config: TrainConfig = TrainConfig(), *, progress: bool = Tru
         "gpdm_objective": float(gpdm_info.objective), "gpdm_steps": int(gpdm_info.steps),
         "relevance_vectors": {k: int(v[0].n_relevance) for k, v in fits.items()},
         "rvm_full": sorted(k for k, v in fits.items() if v[1].full),
+        "rvm_singular": sorted(k for k, v in fits.items() if v[1].singular),
         "seconds": round(time.perf_counter() - start, 2),
     }
     return model, summary

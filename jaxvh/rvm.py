@@ -20,7 +20,10 @@ lives in a fixed number of slots (`capacity`), so every shape is static and the 
 fit is one `lax.while_loop`. It stops when the best of all candidate actions (add,
 re-estimate or delete any basis function) would raise the log marginal likelihood by
 less than `tol` nats and the last noise update moved log beta by less than `beta_tol`:
-the fit is then at a local optimum to within `tol`.
+the fit is then at a local optimum to within `tol`. On noise-free targets the noise
+shrinks until H = A + beta Phi^T Phi is singular in float64: once an action's posterior
+is no longer finite the fit ends, with the posterior of its last noise update (a fresh
+root, before the updates in between drifted; FitInfo `singular`).
 """
 
 from __future__ import annotations
@@ -65,7 +68,9 @@ class RVM(eqx.Module):
 class FitInfo(NamedTuple):
     """iterations run; converged flag; log marginal likelihood gain of the last
     candidate action (nats); relevance vectors kept (bias not counted); bias kept;
-    full: every slot was occupied at the end (raise `capacity` if so)."""
+    full: every slot was occupied at the end (raise `capacity` if so); singular: the
+    fit stopped because its next action's posterior was not finite (the noise had
+    shrunk until H was singular), keeping the last finite one."""
 
     iterations: int
     converged: bool
@@ -73,6 +78,7 @@ class FitInfo(NamedTuple):
     relevance_vectors: int
     bias: bool
     full: bool
+    singular: bool
 
 
 def _features(x, centres, lengthscale):
@@ -109,6 +115,7 @@ class _State(NamedTuple):
     best_alpha: jax.Array  # () its new alpha (inf: delete it)
     gain: jax.Array       # () log-ML gain of that action (nats)
     dlogbeta: jax.Array   # () |change of log beta| at the last noise update
+    singular: jax.Array   # () bool: an action's posterior was not finite; the fit ends
 
 
 class _Problem(NamedTuple):
@@ -276,35 +283,55 @@ def _start(pb, capacity, alpha_max):
     S = beta * norms - beta**2 * sigma * g**2
     Q = beta * PT - beta**2 * sigma * jnp.outer(g, PT[j0])
     st = _State(jnp.zeros(B, bool).at[j0].set(True), alpha, slots, jnp.asarray(1), beta, R,
-                pb.Gp[slots], S, Q, jnp.asarray(0), j0, inf, inf, inf)
+                pb.Gp[slots], S, Q, jnp.asarray(0), j0, inf, inf, inf, jnp.asarray(False))
     return _choose(st, alpha_max)
+
+
+def _if_finite(action):
+    """The action, or, where its posterior (beta, R, S, Q) is not finite, the state it
+    was given, marked singular."""
+    def guarded(pb, st, alpha_max):
+        new = action(pb, st, alpha_max)
+        finite = (jnp.isfinite(new.beta) & jnp.all(jnp.isfinite(new.R))
+                  & jnp.all(jnp.isfinite(new.S)) & jnp.all(jnp.isfinite(new.Q)))
+        return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new,
+                            st._replace(singular=jnp.asarray(True)))
+    return guarded
 
 
 @eqx.filter_jit
 def _solve(D2, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
     pb = _problem(D2, T, lengthscale)
     state = _start(pb, capacity, alpha_max)
+    basis_update, noise_update = _if_finite(_basis_update), _if_finite(_noise_update)
+
+    def converged(st):
+        return (st.gain < tol) & (st.dlogbeta < beta_tol)
 
     def cond(st):
-        return (st.it < max_iter) & ~((st.gain < tol) & (st.dlogbeta < beta_tol))
+        return (st.it < max_iter) & ~converged(st) & ~st.singular
 
     def body(carry):
         # up to `every` - 1 basis actions, while the best one gains tol; then beta. The
-        # interval doubles (to 8 noise_every at most) while beta moves by < 3 % per update
-        st, every = carry
+        # interval doubles (to 8 noise_every at most) while beta moves by < 3 % per update.
+        # `fresh` is the state after the last noise update that stayed finite
+        st, every, fresh = carry
         start = st.it
         st = jax.lax.while_loop(
-            lambda s: (s.it - start < every - 1) & (s.gain >= tol) & (s.it < max_iter),
-            lambda s: _basis_update(pb, s, alpha_max), st)
-        st = _noise_update(pb, st, alpha_max)
+            lambda s: (s.it - start < every - 1) & (s.gain >= tol) & (s.it < max_iter)
+            & ~s.singular,
+            lambda s: basis_update(pb, s, alpha_max), st)
+        st = jax.lax.cond(st.singular, lambda s: s, lambda s: noise_update(pb, s, alpha_max), st)
+        fresh = jax.tree.map(lambda a, b: jnp.where(st.singular, a, b), fresh, st)
         return st, jnp.where(st.dlogbeta < 0.03, jnp.minimum(2 * every, 8 * noise_every),
-                             noise_every)
+                             noise_every), fresh
 
-    state, _ = jax.lax.while_loop(lambda c: cond(c[0]), body, (state, jnp.asarray(noise_every)))
-    converged = ~cond(state._replace(it=jnp.asarray(0)))
-    # the loop ends on a noise update, so R is a fresh root
-    return (state.slots, state.alpha, state.beta, state.it, state.gain, converged,
-            _mean(pb, state), _covariance(state))
+    state, _, fresh = jax.lax.while_loop(lambda c: cond(c[0]), body,
+                                         (state, jnp.asarray(noise_every), state))
+    # the loop ends on a noise update, so R is a fresh root, unless it ended singular
+    post = jax.tree.map(lambda a, b: jnp.where(state.singular, a, b), fresh, state)
+    return (post.slots, post.alpha, post.beta, state.it, post.gain, converged(state),
+            state.singular, _mean(pb, post), _covariance(post))
 
 
 _squared_distances = jax.jit(lambda X: gp.squared_distances(X, X))
@@ -348,7 +375,7 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
         out = _solve(D2, jnp.asarray((Y - y_mean) / y_scale), jnp.asarray(lengthscale),
                      capacity, max_iter, noise_every, tol, beta_tol, alpha_max)
-        slots, alpha, beta, iterations, gain, converged, mu, Sigma = jax.device_get(out)
+        slots, alpha, beta, iterations, gain, converged, singular, mu, Sigma = jax.device_get(out)
     order = np.argsort(slots)
     order = order[slots[order] < B]                 # occupied slots by basis index
     basis = slots[order]
@@ -363,7 +390,7 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     model = RVM(*jax.device_put([np.asarray(a, dtype) for a in (
         X[idx], mu, cov, alpha, 1.0 / beta, lengthscale, y_mean, y_scale)]))
     info = FitInfo(int(iterations), bool(converged), float(gain), len(idx), has_bias,
-                   len(basis) == capacity)
+                   len(basis) == capacity, bool(singular))
     return model, info
 
 

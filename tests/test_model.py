@@ -49,6 +49,8 @@ def test_train_summary_and_maps(trained):
         rvm_map = getattr(m, name)
         used = rvm_map.n_relevance + int(np.isfinite(np.asarray(rvm_map.alpha)[-1]))
         assert (name in summary["rvm_full"]) == (used == slots)
+        assert all(np.all(np.isfinite(np.asarray(a)))
+                   for a in (rvm_map.weights, rvm_map.cov, rvm_map.noise))
     X = np.asarray(m.gpdm.X)
     # f^-1 maps the training descriptors back near their own latent points.
     Xhat, _ = jax.vmap(lambda v: rvm.predict(m.inverse_map, v))(m.train_descriptors)

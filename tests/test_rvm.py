@@ -70,7 +70,7 @@ def test_rvm_posterior_with_nothing_pruned_matches_dense_bayesian_regression(x64
     alpha, beta = rng.uniform(0.5, 2.0, size=B), 4.0
     st = rvm._refresh(pb, rvm._State(jnp.ones(B, bool), jnp.asarray(alpha), jnp.arange(B), B,
                                      jnp.asarray(beta), jnp.zeros((B, B)), pb.Gp[:B],
-                                     jnp.zeros(B), jnp.zeros((B, 3)), 0, 0, 1.0, 0.0, 0.0))
+                                     jnp.zeros(B), jnp.zeros((B, 3)), 0, 0, 1.0, 0.0, 0.0, False))
     Sigma, mu, S, Q = _dense_posterior(Phi, T, np.ones(B, bool), alpha, beta)
     np.testing.assert_allclose(rvm._covariance(st), Sigma, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(rvm._mean(pb, st), mu, rtol=1e-8, atol=1e-10)
@@ -151,6 +151,26 @@ def test_rvm_capacity_caps_the_active_set_and_says_so():
     model, info = rvm.fit(X, y, lengthscale=2.0, capacity=4)
     assert info.full and info.relevance_vectors + info.bias == 4
     assert np.isfinite(_rmse(model, Xt, yt))
+
+
+@pytest.mark.parametrize("n", [100, 200, 300])
+def test_rvm_on_noise_free_targets_ends_finite_and_interpolates(n):
+    """Targets with no noise drive the noise to 0 until H is singular in float64 (before
+    the guard, the fit ran on to NaN weights; a mocap training set did so too): the fit
+    must say so and keep a finite posterior that interpolates the true function between
+    the training inputs (a closed curve in 6-D, sampled twice around; 9 outputs)."""
+    def curve(t):
+        return (np.stack([np.cos(k * t + k) for k in (1, 2, 3)]
+                         + [np.sin(k * t) for k in (1, 2, 3)], -1),
+                np.stack([np.sin(j * t + 0.3 * j) for j in range(1, 10)], -1))
+    t = np.linspace(0, 4 * np.pi, n, endpoint=False)
+    X, Y = curve(t)
+    model, info = rvm.fit(X, Y)
+    assert info.singular and not info.converged
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in (model.weights, model.cov, model.noise))
+    Xm, Ym = curve(t + np.pi * 2 / n)                  # halfway between training inputs
+    mean = jax.vmap(lambda x: rvm.predict(model, x)[0])(jnp.asarray(Xm, jnp.float32))
+    assert np.abs(np.asarray(mean) - Ym).max() < 0.02  # of outputs of amplitude 1
 
 
 def test_rvm_predict_is_jittable_vmappable_float32():
