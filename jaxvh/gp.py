@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
+import scipy.linalg.cython_lapack  # noqa: F401  (loaded now: see one_blas_thread)
+import threadpoolctl
 
 __all__ = [
     "RBF",
@@ -156,6 +158,17 @@ class Sum(Kernel):
 
     def noise(self):
         return self.k1.noise() + self.k2.noise()
+
+
+def one_blas_thread():
+    """A context that limits every BLAS library to one thread (threadpoolctl), the
+    OpenBLAS behind jaxlib's CPU LAPACK kernels included: jaxlib loads that one
+    (scipy's `cython_lapack`) at its first factorisation, and a limit only covers the
+    libraries loaded when it is entered, so this module loads it on import. Before,
+    the first fit of a process factorised with every core and later ones with one; the
+    results differed by ~1e-10, which 200 L-BFGS steps of a GPDM grow into another
+    model. Fits run in it: the factorisations are small, and threads contend with XLA's."""
+    return threadpoolctl.threadpool_limits(limits=1, user_api="blas")
 
 
 def cholesky(K: jax.Array) -> jax.Array:

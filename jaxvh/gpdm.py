@@ -35,7 +35,6 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-import threadpoolctl
 from tqdm.auto import tqdm
 
 from jaxvh import gp, pca
@@ -295,7 +294,7 @@ def fit(V, d: int = 6, *, balanced: bool = False, max_steps: int = 200, solver: 
     # one BLAS thread: OpenBLAS's pool (the Cholesky factors, the small triangular
     # solves, the initial PCA) and XLA's threads otherwise contend for the cores
     # (on the 2-core benchmark machine this alone took the fit from 1.9 to 1.5 s)
-    with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+    with jax.enable_x64(True), gp.one_blas_thread():
         data = prepare(V)
         params = init_params(data, d)
         dyn0, static = eqx.partition(params, _trainable(params))

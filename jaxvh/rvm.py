@@ -34,7 +34,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import threadpoolctl
 
 from jaxvh import gp
 
@@ -372,7 +371,7 @@ def fit(X, Y, lengthscale: float | None = None, *, capacity: int = 128, max_iter
     capacity = min(int(capacity), B)
     y_mean = Y.mean(0)
     y_scale = np.where(Y.std(0) > 0, Y.std(0), 1.0)
-    with jax.enable_x64(True), threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+    with jax.enable_x64(True), gp.one_blas_thread():
         out = _solve(D2, jnp.asarray((Y - y_mean) / y_scale), jnp.asarray(lengthscale),
                      capacity, max_iter, noise_every, tol, beta_tol, alpha_max)
         slots, alpha, beta, iterations, gain, converged, singular, mu, Sigma = jax.device_get(out)

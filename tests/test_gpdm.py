@@ -180,3 +180,28 @@ def test_invert_variance_is_the_spread_of_f_inverse_under_observation_noise(trai
     # Noise doubled: variance four times.
     X2 = jax.vmap(lambda v: gpdm.invert(m.gpdm, v, x0))(gpdm.mu_V(m.gpdm, x0) + 2 * noise)
     assert float(jnp.mean(jnp.var(X2, axis=0))) == pytest.approx(4 * empirical, rel=0.2)
+
+
+_FIT_TWICE = """
+import numpy as np, jax
+from jaxvh import gpdm
+t = np.linspace(0, 6 * np.pi, 300)
+rng = np.random.default_rng(0)
+V = np.sin(np.outer(t, rng.uniform(0.5, 2, 40)) + rng.uniform(0, 6, 40))
+with jax.enable_x64(True):
+    first, second = (np.asarray(gpdm.fit(V, 3, max_steps=20, progress=False)[0].X)
+                     for _ in range(2))
+print(np.abs(first - second).max())
+"""
+
+
+def test_gpdm_fit_is_the_same_first_in_a_process_and_after_another():
+    """A fresh process (nothing loaded yet) fits the same data twice: bit for bit the
+    same latent points. The first fit used to factorise with every core (the LAPACK
+    that jaxlib loads on first use escaped the one-thread limit) and the second with
+    one, so a model depended on whether another had been trained before it."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", _FIT_TWICE], capture_output=True, text=True,
+                         check=True)
+    assert float(out.stdout.split()[-1]) == 0.0
