@@ -12,8 +12,9 @@ the training sequence (subject 0 of `--train-seed`, by default `--seed`;
 `--train-frames` frames, 8 cameras) trains one model (cached in OUT/models/), then
 every test subject 1..S (of `--seed`) is rendered once with 8 cameras (the 4-camera
 setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`; a count that does not divide 8,
-e.g. `--cameras 6`, is rendered on its own ring) and tracked with every method and camera count (tracks cached in OUT/tracks/, so
-an interrupted run resumes; delete them to recompute). Errors are means over the
+e.g. `--cameras 6`, is rendered on its own ring) and tracked with every method and
+camera count (tracks cached in OUT/tracks/, so an interrupted run resumes; delete them
+to recompute). Errors are means over the
 subjects of each sequence's RMS (and geodesic) error.
 
 Diagnostics, every `--diagnose-every`-th frame of each test sequence, to explain the
