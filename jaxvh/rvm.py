@@ -21,9 +21,9 @@ fit is one `lax.while_loop`. It stops when the best of all candidate actions (ad
 re-estimate or delete any basis function) would raise the log marginal likelihood by
 less than `tol` nats and the last noise update moved log beta by less than `beta_tol`:
 the fit is then at a local optimum to within `tol`. On noise-free targets the noise
-shrinks until H = A + beta Phi^T Phi is singular in float64: once an action's posterior
-is no longer finite the fit ends, with the posterior of its last noise update (a fresh
-root, before the updates in between drifted; FitInfo `singular`).
+shrinks until H = A + beta Phi^T Phi is singular in float64: once a noise update's
+fresh posterior is no longer finite the fit ends, with the posterior of the last one
+that was (FitInfo `singular`).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ class FitInfo(NamedTuple):
     """iterations run; converged flag; log marginal likelihood gain of the last
     candidate action (nats); relevance vectors kept (bias not counted); bias kept;
     full: every slot was occupied at the end (raise `capacity` if so); singular: the
-    fit stopped because its next action's posterior was not finite (the noise had
+    fit stopped because a noise update's posterior was not finite (the noise had
     shrunk until H was singular), keeping the last finite one."""
 
     iterations: int
@@ -114,7 +114,7 @@ class _State(NamedTuple):
     best_alpha: jax.Array  # () its new alpha (inf: delete it)
     gain: jax.Array       # () log-ML gain of that action (nats)
     dlogbeta: jax.Array   # () |change of log beta| at the last noise update
-    singular: jax.Array   # () bool: an action's posterior was not finite; the fit ends
+    singular: jax.Array   # () bool: a noise update's posterior was not finite; the fit ends
 
 
 class _Problem(NamedTuple):
@@ -286,23 +286,10 @@ def _start(pb, capacity, alpha_max):
     return _choose(st, alpha_max)
 
 
-def _if_finite(action):
-    """The action, or, where its posterior (beta, R, S, Q) is not finite, the state it
-    was given, marked singular."""
-    def guarded(pb, st, alpha_max):
-        new = action(pb, st, alpha_max)
-        finite = (jnp.isfinite(new.beta) & jnp.all(jnp.isfinite(new.R))
-                  & jnp.all(jnp.isfinite(new.S)) & jnp.all(jnp.isfinite(new.Q)))
-        return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new,
-                            st._replace(singular=jnp.asarray(True)))
-    return guarded
-
-
 @eqx.filter_jit
 def _solve(D2, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, alpha_max):
     pb = _problem(D2, T, lengthscale)
     state = _start(pb, capacity, alpha_max)
-    basis_update, noise_update = _if_finite(_basis_update), _if_finite(_noise_update)
 
     def converged(st):
         return (st.gain < tol) & (st.dlogbeta < beta_tol)
@@ -313,24 +300,27 @@ def _solve(D2, T, lengthscale, capacity, max_iter, noise_every, tol, beta_tol, a
     def body(carry):
         # up to `every` - 1 basis actions, while the best one gains tol; then beta. The
         # interval doubles (to 8 noise_every at most) while beta moves by < 3 % per update.
-        # `fresh` is the state after the last noise update that stayed finite
+        # `fresh` is the state after the last noise update whose posterior (a fresh
+        # factorisation) was finite: basis actions that go non-finite stop on a NaN
+        # gain, and the next factorisation shows it, so only that is checked
         st, every, fresh = carry
         start = st.it
         st = jax.lax.while_loop(
-            lambda s: (s.it - start < every - 1) & (s.gain >= tol) & (s.it < max_iter)
-            & ~s.singular,
-            lambda s: basis_update(pb, s, alpha_max), st)
-        st = jax.lax.cond(st.singular, lambda s: s, lambda s: noise_update(pb, s, alpha_max), st)
-        fresh = jax.tree.map(lambda a, b: jnp.where(st.singular, a, b), fresh, st)
+            lambda s: (s.it - start < every - 1) & (s.gain >= tol) & (s.it < max_iter),
+            lambda s: _basis_update(pb, s, alpha_max), st)
+        st = _noise_update(pb, st, alpha_max)
+        finite = (jnp.isfinite(st.beta) & jnp.all(jnp.isfinite(st.R))
+                  & jnp.all(jnp.isfinite(st.S)) & jnp.all(jnp.isfinite(st.Q)))
+        st, fresh = st._replace(singular=~finite), jax.tree.map(
+            lambda a, b: jnp.where(finite, a, b), st, fresh)
         return st, jnp.where(st.dlogbeta < 0.03, jnp.minimum(2 * every, 8 * noise_every),
                              noise_every), fresh
 
     state, _, fresh = jax.lax.while_loop(lambda c: cond(c[0]), body,
                                          (state, jnp.asarray(noise_every), state))
-    # the loop ends on a noise update, so R is a fresh root, unless it ended singular
-    post = jax.tree.map(lambda a, b: jnp.where(state.singular, a, b), fresh, state)
-    return (post.slots, post.alpha, post.beta, state.it, post.gain, converged(state),
-            state.singular, _mean(pb, post), _covariance(post))
+    # the loop ends on a noise update: unless it was singular, fresh is that state
+    return (fresh.slots, fresh.alpha, fresh.beta, state.it, fresh.gain, converged(state),
+            state.singular, _mean(pb, fresh), _covariance(fresh))
 
 
 _squared_distances = jax.jit(lambda X: gp.squared_distances(X, X))
