@@ -119,10 +119,15 @@ def parse_args(argv):
     return a
 
 
+def model_stem(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int):
+    """OUT/models/ path, without suffix, of the motion's model (.npz) and summary (.json)."""
+    return out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}"
+
+
 def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int):
     """The motion's model from OUT/models/ or trained now (also when the cached file is
     one this jaxvh cannot read); (Model, summary dict, digest of the model file)."""
-    stem = out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}"
+    stem = model_stem(out, motion, clip, clothing, frames, seed)
     path, info = stem.with_suffix(".npz"), stem.with_suffix(".json")
     if path.is_file() and info.is_file():
         try:
@@ -476,8 +481,8 @@ def figure7(traces, args, out, path):
     latent) and the M5 track (paper Fig. 7), for subjects 1 and 2 of the dance."""
     motion = _dance(args)
     clothing = "tight" if motion in TIGHT else "loose"
-    m = model.load(out / "models" / f"{motion}-{args.clips[motion]}-{clothing}-f{args.train_frames}"
-                   f"-seed{args.train_seed}.npz")
+    m = model.load(model_stem(out, motion, args.clips[motion], clothing, args.train_frames,
+                              args.train_seed).with_suffix(".npz"))
     X = np.asarray(m.train_latent)
     c = args.cameras[0]
     subjects = list(range(args.first_subject, args.first_subject + min(args.subjects, 2)))

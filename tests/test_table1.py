@@ -1,5 +1,6 @@
 import importlib.util
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -22,7 +23,7 @@ def test_the_training_and_filter_seeds_follow_seed_unless_set():
 
 def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
     """The first sequence a run renders is the training subject 0 of --train-seed; the
-    test subjects keep --seed."""
+    test subjects, rendered after the model and the plans, keep --seed."""
     calls = []
 
     def render(clip, clothing, n_cameras, frames, subject, seed, **kw):
@@ -36,7 +37,12 @@ def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
         table1.run(args)
     assert calls == [("walk", 0, 5, 40)]
 
+    # With the model and the plans given, the first rendering is test subject 1 of --seed.
     calls.clear()
+    plan = SimpleNamespace(**{k: 1 for k in table1.carve.LIST_FIELDS})
+    monkeypatch.setattr(table1, "trained_model",
+                        lambda *a: (SimpleNamespace(body_height=1.7), {}, "digest"))
+    monkeypatch.setattr(table1, "sized_plans", lambda *a: {8: plan, 4: plan})
     with pytest.raises(_Rendered):
-        table1.studio_views("walk", "loose", 10, 1, args.seed, [8])
-    assert calls == [("walk", 1, 3, 10)]
+        table1.run(args)
+    assert calls == [("walk", 1, 3, args.frames)]
