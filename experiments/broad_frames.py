@@ -1,0 +1,89 @@
+"""Where the hull says little: per-frame errors of saved Table 1 tracks on the frames
+where M5's likelihood width nu_t is broad, against the rest.
+
+    python experiments/broad_frames.py landed=DIR [variant=DIR ...] [--factor 4] [--json]
+
+Each DIR is a `jaxvh table1` output folder (its tracks/ hold one .npz per motion,
+clip, camera count, subject and method). For every (clip, cameras, subject) of the
+first folder's M5 tracks, the broad frames are those whose nu_t exceeds `--factor`
+times its median over the sequence (the frames where the reliability of f^-1 of the
+hull drops and the carving acts, *Table 1 on the studio*); prints the mean per-frame
+RMS joint-angle error (degrees) of every method of every folder on those frames and
+on the rest. The first folder's frames are used for all, so methods compare on the
+same frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+_TRACK = re.compile(r"(?P<seq>.+-c\d+-s\d+)-(?P<method>M\d)-[0-9a-f]+\.npz")
+
+
+def _tracks(folder: Path) -> dict[tuple[str, str], Path]:
+    """{(sequence, method): path} of a table1 folder's cached tracks (diagnostics skipped)."""
+    found = {}
+    for path in sorted((folder / "tracks").glob("*.npz")):
+        m = _TRACK.fullmatch(path.name)
+        if m:
+            found[m["seq"], m["method"]] = path
+    return found
+
+
+def _mean(errors: np.ndarray) -> float | None:
+    """Mean degrees, to 0.01; None for no frames."""
+    return round(float(errors.mean()), 2) if errors.size else None
+
+
+def broad_frames(folders: dict[str, Path], factor: float = 4.0) -> dict:
+    """{sequence: {"frames": broad count, "NAME METHOD": [broad mean, rest mean]}}."""
+    tracks = {name: _tracks(folder) for name, folder in folders.items()}
+    first = next(iter(tracks.values()))
+    result = {}
+    for seq, method in first:
+        if method != "M5":
+            continue
+        nu = np.load(first[seq, method])["likelihood_width"]
+        broad = nu > factor * np.median(nu)
+        row = {"frames": int(broad.sum())}
+        for name, found in tracks.items():
+            for (s, m), path in found.items():
+                if s == seq:
+                    e = np.load(path)["rms_deg"]
+                    row[f"{name} {m}"] = [_mean(e[broad]), _mean(e[~broad])]
+        result[seq] = row
+    return result
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", nargs="+", help="NAME=DIR, a table1 output folder each")
+    ap.add_argument("--factor", type=float, default=4.0,
+                    help="broad: nu_t above this many times its median")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON last")
+    args = ap.parse_args()
+    folders = {}
+    for item in args.folders:
+        name, sep, folder = item.partition("=")
+        if not sep or not (Path(folder) / "tracks").is_dir():
+            raise SystemExit(f"expected NAME=DIR with DIR/tracks a folder, got {item!r}")
+        folders[name] = Path(folder)
+    result = broad_frames(folders, args.factor)
+    if not result:
+        raise SystemExit("no M5 tracks in the first folder")
+    print("mean per-frame RMS error, degrees: broad frames / the rest")
+    for seq, row in result.items():
+        cells = "  ".join(f"{k} {b if b is not None else '-'}/{r}"
+                          for k, (b, r) in ((k, v) for k, v in row.items() if k != "frames"))
+        print(f"{seq} ({row['frames']} broad): {cells}")
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

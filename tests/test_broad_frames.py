@@ -1,0 +1,37 @@
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+spec = importlib.util.spec_from_file_location(
+    "broad_frames", Path(__file__).resolve().parent.parent / "experiments" / "broad_frames.py")
+broad_frames = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(broad_frames)
+
+
+def _save(folder, name, **arrays):
+    (folder / "tracks").mkdir(parents=True, exist_ok=True)
+    np.savez(folder / "tracks" / name, **arrays)
+
+
+def test_broad_frames_splits_every_folder_on_the_first_folders_m5_width(tmp_path):
+    """Frames 2 and 5 of six have a width over 4x the median (0.05): every method of
+    every folder is averaged on those two and on the other four, by hand below."""
+    nu = np.array([0.05, 0.05, 0.5, 0.04, 0.06, 0.3])
+    seq = "dance-dance_a-loose-c4-s6"
+    a, b = tmp_path / "a", tmp_path / "b"
+    _save(a, f"{seq}-M5-0123abcd.npz", likelihood_width=nu,
+          rms_deg=np.array([1.0, 2.0, 10.0, 3.0, 4.0, 20.0]))
+    _save(a, f"{seq}-diag-150-0123abcd.npz", rms_deg=np.zeros(6))   # not a method's track
+    _save(b, f"{seq}-M3-89abcdef.npz", rms_deg=np.array([5.0, 5.0, 1.0, 7.0, 7.0, 3.0]))
+    _save(b, f"{seq}-M5-89abcdef.npz", likelihood_width=np.full(6, 0.05), rms_deg=np.ones(6))
+    got = broad_frames.broad_frames({"landed": a, "variant": b})
+    assert got == {seq: {"frames": 2, "landed M5": [15.0, 2.5], "variant M3": [2.0, 6.0],
+                         "variant M5": [1.0, 1.0]}}
+
+
+def test_broad_frames_reports_no_broad_frames_as_none(tmp_path):
+    _save(tmp_path, "walking-walk-loose-c8-s7-M5-0123abcd.npz",
+          likelihood_width=np.full(4, 0.05), rms_deg=np.array([1.0, 2.0, 3.0, 4.0]))
+    row = broad_frames.broad_frames({"x": tmp_path})["walking-walk-loose-c8-s7"]
+    assert row == {"frames": 0, "x M5": [None, 2.5]}
