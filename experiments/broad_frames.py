@@ -25,13 +25,19 @@ import numpy as np
 _TRACK = re.compile(r"(?P<seq>.+-c\d+-s\d+)-(?P<method>M\d)-[0-9a-f]+\.npz")
 
 
-def _tracks(folder: Path) -> dict[tuple[str, str], Path]:
-    """{(sequence, method): path} of a table1 folder's cached tracks (diagnostics skipped)."""
-    found = {}
+def _tracks(folder: Path) -> dict[str, dict[str, Path]]:
+    """{sequence: {method: path}} of a table1 folder's cached tracks (diagnostics
+    skipped); two tracks of one sequence and method (runs of two configurations in
+    one folder) are an error."""
+    found: dict[str, dict[str, Path]] = {}
     for path in sorted((folder / "tracks").glob("*.npz")):
         m = _TRACK.fullmatch(path.name)
         if m:
-            found[m["seq"], m["method"]] = path
+            methods = found.setdefault(m["seq"], {})
+            if m["method"] in methods:
+                raise ValueError(f"{folder}: two {m['method']} tracks of {m['seq']} "
+                                 f"({methods[m['method']].name}, {path.name})")
+            methods[m["method"]] = path
     return found
 
 
@@ -45,17 +51,16 @@ def broad_frames(folders: dict[str, Path], factor: float = 4.0) -> dict:
     tracks = {name: _tracks(folder) for name, folder in folders.items()}
     first = next(iter(tracks.values()))
     result = {}
-    for seq, method in first:
-        if method != "M5":
+    for seq, methods in first.items():
+        if "M5" not in methods:
             continue
-        nu = np.load(first[seq, method])["likelihood_width"]
+        nu = np.load(methods["M5"])["likelihood_width"]
         broad = nu > factor * np.median(nu)
         row = {"frames": int(broad.sum())}
         for name, found in tracks.items():
-            for (s, m), path in found.items():
-                if s == seq:
-                    e = np.load(path)["rms_deg"]
-                    row[f"{name} {m}"] = [_mean(e[broad]), _mean(e[~broad])]
+            for method, path in found.get(seq, {}).items():
+                e = np.load(path)["rms_deg"]
+                row[f"{name} {method}"] = [_mean(e[broad]), _mean(e[~broad])]
         result[seq] = row
     return result
 
@@ -78,8 +83,8 @@ def main() -> None:
         raise SystemExit("no M5 tracks in the first folder")
     print("mean per-frame RMS error, degrees: broad frames / the rest")
     for seq, row in result.items():
-        cells = "  ".join(f"{k} {b if b is not None else '-'}/{r}"
-                          for k, (b, r) in ((k, v) for k, v in row.items() if k != "frames"))
+        errors = {k: v for k, v in row.items() if k != "frames"}
+        cells = "  ".join(f"{k} {'-' if b is None else b}/{r}" for k, (b, r) in errors.items())
         print(f"{seq} ({row['frames']} broad): {cells}")
     if args.json:
         print(json.dumps(result))

@@ -2,6 +2,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 spec = importlib.util.spec_from_file_location(
     "broad_frames", Path(__file__).resolve().parent.parent / "experiments" / "broad_frames.py")
@@ -35,3 +36,11 @@ def test_broad_frames_reports_no_broad_frames_as_none(tmp_path):
           likelihood_width=np.full(4, 0.05), rms_deg=np.array([1.0, 2.0, 3.0, 4.0]))
     row = broad_frames.broad_frames({"x": tmp_path})["walking-walk-loose-c8-s7"]
     assert row == {"frames": 0, "x M5": [None, 2.5]}
+
+
+def test_broad_frames_refuses_two_tracks_of_one_sequence_and_method(tmp_path):
+    for tag in ("0123abcd", "89abcdef"):
+        _save(tmp_path, f"walking-walk-loose-c8-s7-M5-{tag}.npz",
+              likelihood_width=np.full(4, 0.05), rms_deg=np.ones(4))
+    with pytest.raises(ValueError, match="two M5 tracks of walking-walk-loose-c8-s7"):
+        broad_frames.broad_frames({"x": tmp_path})
