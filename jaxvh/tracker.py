@@ -364,11 +364,12 @@ def likelihood_width(tracker: Tracker, params: TrackerParams, v, x_in):
     """nu_t () latent units^2 of this frame's likelihood exp(-|x^theta - x|^2 / nu_t),
     given the hull's descriptor v (D,) and f^-1(v) = x_in (d,). "fixed": the paper's
     nu. "adaptive": 2 nu_scale `gpdm.invert_variance(v, x_in)`, a Gaussian likelihood whose
-    variance per dimension is nu_scale times that of f^-1 (the residuals of the
-    descriptor bins are correlated, so the least-squares variance alone is too
-    small), floored at MIN_LIKELIHOOD_WIDTH: sharp where the hull pins the pose down
-    (tight clothing, many cameras), broad where it does not, so that the dynamics
-    carry the track there."""
+    variance per dimension is nu_scale times that of f^-1 (the least-squares variance
+    treats the residual as noise around the right pose; on a new subject it is mostly
+    the observation model's misfit, which moves f^-1, so the variance alone is too
+    small: `experiments/latent_calibration.py`), floored at MIN_LIKELIHOOD_WIDTH:
+    sharp where the hull pins the pose down (tight clothing, many cameras), broad
+    where it does not, so that the dynamics carry the track there."""
     if tracker.likelihood == "fixed":
         return params.nu
     width = 2 * params.nu_scale * gpdm.invert_variance(tracker.model.gpdm, v, x_in)
