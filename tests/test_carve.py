@@ -57,7 +57,8 @@ def test_surface_and_median_match_dense_numpy(rig, grid):
                                atol=grid.voxel_size / 2 + 1e-6)
 
 
-@pytest.mark.parametrize("block", [2, 3, 5])
+@pytest.mark.parametrize("block", [pytest.param(2, marks=pytest.mark.slow), 3,
+                                   pytest.param(5, marks=pytest.mark.slow)])
 def test_bit_packed_surface_for_other_blocks(block, rig):
     grid = carve.Grid((-0.6, -0.6, 0.3), 0.02, (60, 60, 60))
     sil = analytic.silhouettes(rig, analytic.TWO_SPHERES)

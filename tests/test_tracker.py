@@ -24,8 +24,12 @@ def _run(tr, params, seq, frames, key=0):
     return jax.tree.map(lambda *a: np.stack(a), *out)
 
 
+# M1 and M2 (also tracked by the CI's demo smoke run) and the particles' orientation
+# run with -m slow, to keep the default run short.
 @pytest.mark.parametrize("method, orientation",
-                         [(m, "training") for m in tracker.METHODS] + [("M5", "particles")])
+                         [pytest.param(m, "training", marks=pytest.mark.slow)
+                          if m in ("M1", "M2") else (m, "training") for m in tracker.METHODS]
+                         + [pytest.param("M5", "particles", marks=pytest.mark.slow)])
 def test_every_method_tracks_without_nan_and_finds_the_heading(method, orientation, trained,
                                                                test_seq):
     _, m, _ = trained
