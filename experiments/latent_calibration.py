@@ -124,15 +124,18 @@ def oracle_latent(m: model.Model, angles, starts):
 
 
 @eqx.filter_jit
-def _detection(m: model.Model, weights, v):
-    """x_in = f^-1(v) (d,), its least-squares variance () and its sandwich variance ()."""
+def _frame(m: model.Model, weights, v, angles, x_last, first):
+    """x_in = f^-1(v) (d,), its least-squares variance (), its sandwich variance () and
+    x* (d,), solved from x_in and from mu_X(x_last), where the dynamics carry the last
+    frame's x* (from mu_X(x_in) at the first frame, first () bool)."""
     x_in = tracker.inverse(m, v, "refined")
-    J, r = jax.jacfwd(lambda x: (gpdm._weighted_residual(m.gpdm, x, v),) * 2,
-                      has_aux=True)(x_in)
-    return x_in, gpdm.invert_variance(m.gpdm, v, x_in), sandwich_variance(J, r, weights)
+    J, r = gpdm.residual_jacobian(m.gpdm, v, x_in)
+    carried = gpdm.mu_X(m.gpdm, jnp.where(first, x_in, x_last))
+    x_star = oracle_latent(m, angles, jnp.stack([x_in, carried]))
+    return (x_in, gpdm.least_squares_variance(J, r), sandwich_variance(J, r, weights),
+            x_star)
 
 
-_oracle = eqx.filter_jit(oracle_latent)
 _poses = eqx.filter_jit(lambda m, X: jax.vmap(lambda x: tracker.pose_from_latent(m, x))(X))
 _predict = eqx.filter_jit(lambda m, X: jax.vmap(lambda x: gpdm.mu_X(m.gpdm, x))(X))
 
@@ -147,11 +150,10 @@ def calibrate(m: model.Model, seq, plan, weights, params, train_speed: float,
         V, _, _ = table1._hull_descriptor(plan, jnp.asarray(seq.frame_silhouettes(t)),
                                           jnp.float32(H), jnp.asarray([theta[t]], jnp.float32),
                                           config=m.config.descriptor)
-        x_in, ls, sw = _detection(m, weights, V[0])
-        # x* from x_in and from where the dynamics carry the last frame's x*
-        carried = _predict(m, jnp.asarray(XS[-1:] if XS else x_in[None]))[0]
-        x_star = _oracle(m, jnp.asarray(seq.joint_angles[t], jnp.float32),
-                         jnp.stack([x_in, carried]))
+        x_last = XS[-1] if XS else np.zeros(m.latent_dim, np.float32)
+        x_in, ls, sw, x_star = _frame(m, weights, V[0],
+                                      jnp.asarray(seq.joint_angles[t], jnp.float32),
+                                      jnp.asarray(x_last), jnp.bool_(t == 0))
         X.append(np.asarray(x_in)), LS.append(float(ls)), SW.append(float(sw))
         XS.append(np.asarray(x_star))
     X, LS, SW, XS = np.array(X), np.array(LS), np.array(SW), np.array(XS)

@@ -224,21 +224,31 @@ def invert(model: GPDM, v: jax.Array, x0: jax.Array, max_steps: int = 50) -> jax
     return jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, x0)
 
 
-def invert_variance(model: GPDM, v: jax.Array, x: jax.Array) -> jax.Array:
-    """The least-squares variance () per latent dimension, latent units^2, of x (d,) =
-    `invert`(v) for the descriptor v (D,): s^2 tr((J^T J)^-1) / d, with J (D, d) the
-    Jacobian of the weighted residual W (v - mu_V(x)) and s^2 = |W (v - mu_V(x))|^2 /
-    (D - d) the residual variance (the classical covariance of a nonlinear
-    least-squares estimate). A descriptor the GPDM explains badly or a pose the
-    descriptor barely moves with gives a large one."""
+def residual_jacobian(model: GPDM, v: jax.Array, x: jax.Array):
+    """The weighted residual r = W (v - mu_V(x)) (D,) of the descriptor v (D,) at the
+    latent point x (d,), and its Jacobian J (D, d) in x, from one forward pass: (J, r)."""
     def residual(x):  # (residual, residual as aux): one pass gives both J and it
         r = _weighted_residual(model, x, v)
         return r, r
 
-    J, r = jax.jacfwd(residual, has_aux=True)(x)
+    return jax.jacfwd(residual, has_aux=True)(x)
+
+
+def least_squares_variance(J: jax.Array, r: jax.Array) -> jax.Array:
+    """s^2 tr((J^T J)^-1) / d (), s^2 = |r|^2 / (D - d): the classical variance per
+    dimension of a least-squares estimate whose residual r (D,) has Jacobian J (D, d)."""
     D, d = J.shape
     s2 = jnp.sum(r ** 2) / (D - d)
     return s2 * jnp.trace(jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))) / d
+
+
+def invert_variance(model: GPDM, v: jax.Array, x: jax.Array) -> jax.Array:
+    """The least-squares variance () per latent dimension, latent units^2, of x (d,) =
+    `invert`(v) for the descriptor v (D,): `least_squares_variance` of the weighted
+    residual W (v - mu_V(x)) and its Jacobian (the classical covariance of a nonlinear
+    least-squares estimate). A descriptor the GPDM explains badly or a pose the
+    descriptor barely moves with gives a large one."""
+    return least_squares_variance(*residual_jacobian(model, v, x))
 
 
 def mu_X(model: GPDM, x: jax.Array) -> jax.Array:
