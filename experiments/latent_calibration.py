@@ -22,6 +22,10 @@ test subjects, at the TRUE heading (orientation errors stay out):
   its least-squares variance (the ratio is the nu_scale that would calibrate it), and
   the dynamics' one-step error |mu_X(x*_{t-1}) - x*_t|^2 / d against the variance the
   tracker's prior assumes (the GPDM's sigma_n^2 + process_noise^2);
+- whether those errors are the white noise the tracker assumes: the lag-1
+  autocorrelation of the dynamics' error (first-order dynamics leave 1 - r^2 of it
+  after carrying r times the last frame's error, a second-order correction) and its
+  correlation with detection's error (which moves the best weight of the two);
 - the RMS joint-angle error (degrees) of x* (the floor of the latent chain), of x_in
   (detection, M3 at the true heading) and of k x_in + (1 - k) mu_X(x*_{t-1}), detection
   and the dynamics combined with the last frame known exactly: with the tracker's
@@ -123,6 +127,19 @@ def oracle_latent(m: model.Model, angles, starts):
     return xs[jnp.argmin(jnp.where(jnp.isfinite(costs), costs, jnp.inf))]
 
 
+def lag1_autocorrelation(errors) -> float:
+    """sum_t e_t . e_{t-1} / sum_t |e_t|^2 of a series of error vectors (T, d), about
+    zero (not centred: a persistent offset counts as correlated)."""
+    e = np.asarray(errors, np.float64)
+    return float(np.sum(e[1:] * e[:-1]) / np.sum(e**2))
+
+
+def error_correlation(a, b) -> float:
+    """sum a . b / sqrt(sum |a|^2 sum |b|^2) of two error series (T, d), about zero."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.sum(a * b) / np.sqrt(np.sum(a**2) * np.sum(b**2)))
+
+
 @eqx.filter_jit
 def _frame(m: model.Model, weights, v, angles, x_last, first):
     """x_in = f^-1(v) (d,), its least-squares variance (), its sandwich variance () and
@@ -181,6 +198,8 @@ def calibrate(m: model.Model, seq, plan, weights, params, train_speed: float,
         "dynamics_err2_median": float(np.median(dyn_err)),
         "dynamics_err2_mean": float(np.mean(dyn_err)),
         "prior_variance": prior_var,
+        "dynamics_err_lag1_autocorrelation": lag1_autocorrelation(pred - XS[1:]),
+        "detection_dynamics_err_correlation": error_correlation(X[1:] - XS[1:], pred - XS[1:]),
         "rms_deg_oracle_latent": rms(XS),
         "rms_deg_detection": rms(X),
         "rms_deg_detection_from_frame_1": rms(X[1:], slice(1, None)),
@@ -243,6 +262,8 @@ COLUMNS = [("LS var", "ls_variance_median", ".5f"), ("sandw/LS", "sandwich_over_
            ("det err2", "detection_err2_median", ".5f"),
            ("nu_scale*", "calibrated_nu_scale_median", ".1f"),
            ("dyn err2", "dynamics_err2_median", ".5f"), ("prior var", "prior_variance", ".5f"),
+           ("dyn AC1", "dynamics_err_lag1_autocorrelation", ".2f"),
+           ("det~dyn", "detection_dynamics_err_correlation", ".2f"),
            ("x* deg", "rms_deg_oracle_latent", ".2f"), ("det deg", "rms_deg_detection_from_frame_1", ".2f"),
            ("k deg", "rms_deg_combined_tracker_k", ".2f"), ("best deg", "rms_deg_combined_best_k", ".2f"),
            ("best k", "best_k", ".3f"), ("speed", "speed_over_training", ".3f")]

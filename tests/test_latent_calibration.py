@@ -64,3 +64,24 @@ def test_the_oracle_latent_reproduces_a_pose_from_a_wrong_start(trained):
     x_star = latent_calibration.oracle_latent(m, angles, jnp.stack([far, x0 + 0.05]))
     err = np.abs(np.asarray(tracker.pose_from_latent(m, x_star) - angles)).max()
     assert err < 1e-3
+
+
+def test_the_lag1_autocorrelation_of_an_ar1_series_is_its_coefficient(rng):
+    """e_t = rho e_{t-1} + w_t (stationary, independent dimensions): the estimate against
+    rho, within its sampling spread (about 1 / sqrt(T d)); white noise gives about 0."""
+    T, d, rho = 4000, 6, 0.6
+    w = rng.normal(size=(T, d))
+    e = np.zeros((T, d))
+    e[0] = w[0] / np.sqrt(1 - rho**2)
+    for t in range(1, T):
+        e[t] = rho * e[t - 1] + w[t]
+    assert abs(latent_calibration.lag1_autocorrelation(e) - rho) < 0.03
+    assert abs(latent_calibration.lag1_autocorrelation(w)) < 0.03
+
+
+def test_the_error_correlation_of_mixed_series_is_the_mixing_cosine(rng):
+    """b = c a + sqrt(1 - c^2) n with a, n independent, equal variance: correlation c."""
+    a, n = rng.normal(size=(2, 4000, 6))
+    for c in (-0.5, 0.0, 0.3, 0.9):
+        b = c * a + np.sqrt(1 - c**2) * n
+        assert abs(latent_calibration.error_correlation(a, b) - c) < 0.03
