@@ -68,7 +68,8 @@ def test_the_oracle_latent_reproduces_a_pose_from_a_wrong_start(trained):
 
 def test_the_lag1_autocorrelation_of_an_ar1_series_is_its_coefficient(rng):
     """e_t = rho e_{t-1} + w_t (stationary, independent dimensions): the estimate against
-    rho, within its sampling spread (about 1 / sqrt(T d)); white noise gives about 0."""
+    rho within 0.03, about five times its sampling spread 1 / sqrt(T d) = 0.006; white
+    noise gives 0 within the same."""
     T, d, rho = 4000, 6, 0.6
     w = rng.normal(size=(T, d))
     e = np.zeros((T, d))
