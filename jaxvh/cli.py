@@ -70,7 +70,8 @@ def synth(
 
 @app.command()
 def train(
-    sequence: Path = typer.Argument(..., help="a training sequence written by `jaxvh synth`"),
+    sequence: Path = typer.Argument(..., exists=True, dir_okay=False,
+                                   help="a training sequence written by `jaxvh synth`"),
     out: Path = typer.Option(Path("model.npz"), help="output model file"),
     latent_dim: int = typer.Option(6, help="dimension d of the GPDM latent space"),
     gpdm_steps: int = typer.Option(200, help="optimiser budget of the GPDM fit"),
@@ -99,8 +100,10 @@ def train(
 
 @app.command()
 def track(
-    sequence: Path = typer.Argument(..., help="a sequence written by `jaxvh synth`"),
-    model_file: Path = typer.Option(..., "--model", help="a model written by `jaxvh train`"),
+    sequence: Path = typer.Argument(..., exists=True, dir_okay=False,
+                                   help="a sequence written by `jaxvh synth`"),
+    model_file: Path = typer.Option(..., "--model", exists=True, dir_okay=False,
+                                    help="a model written by `jaxvh train`"),
     method: str = typer.Option("M5", help="M1 ... M5 (see README)"),
     cameras: int = typer.Option(0, help="track with N evenly spaced cameras of the sequence's "
                                         "(4 of 8: the paper's subset; 0: all of them)"),

@@ -18,3 +18,12 @@ def test_track_refuses_a_bad_option(tmp_path, trained, option, value, message):
                                       option, value])
     assert result.exit_code != 0
     assert message in result.output
+
+
+def test_a_missing_input_file_is_refused_in_one_line_before_anything_loads(tmp_path):
+    missing = tmp_path / "nosuch.npz"
+    for args in (["train", str(missing)], ["track", str(missing), "--model", str(missing)]):
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 2                   # click's usage error, no traceback
+        assert "does not exist" in result.output
+        assert isinstance(result.exception, SystemExit)   # not the loader's FileNotFoundError
