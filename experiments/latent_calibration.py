@@ -109,7 +109,7 @@ def sandwich_variance(J, r, weights):
     tr(B G^T weights G B) / d with B = (J^T J)^-1 and G = J * r[:, None], times D / (D -
     d). With identity weights and equal |r_i| it is the classical s^2 tr(B) / d."""
     D, d = J.shape
-    B = jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))
+    B = gpdm.normal_inverse(J)
     G = J * r[:, None]
     return D / (D - d) * jnp.trace(B @ G.T @ weights @ G @ B) / d
 
@@ -176,9 +176,10 @@ def calibrate(m: model.Model, seq, plan, weights, params, train_speed: float,
     X, LS, SW, XS = np.array(X), np.array(LS), np.array(SW), np.array(XS)
     d = X.shape[1]
     true = seq.joint_angles
-    detect_err = ((X - XS) ** 2).sum(1) / d
     pred = np.asarray(_predict(m, jnp.asarray(XS[:-1])))
-    dyn_err = ((pred - XS[1:]) ** 2).sum(1) / d
+    e_detect, e_dyn = X - XS, pred - XS[1:]    # (T, d), (T - 1, d)
+    detect_err = (e_detect ** 2).sum(1) / d
+    dyn_err = (e_dyn ** 2).sum(1) / d
     prior_var = float(gpdm.dynamics_noise(m.gpdm) + params.process_noise ** 2)
     half_nu = np.maximum(float(params.nu_scale) * LS[1:], tracker.MIN_LIKELIHOOD_WIDTH / 2)
     k_tracker = (prior_var / (prior_var + half_nu))[:, None]
@@ -198,8 +199,8 @@ def calibrate(m: model.Model, seq, plan, weights, params, train_speed: float,
         "dynamics_err2_median": float(np.median(dyn_err)),
         "dynamics_err2_mean": float(np.mean(dyn_err)),
         "prior_variance": prior_var,
-        "dynamics_err_lag1_autocorrelation": lag1_autocorrelation(pred - XS[1:]),
-        "detection_dynamics_err_correlation": error_correlation(X[1:] - XS[1:], pred - XS[1:]),
+        "dynamics_err_lag1_autocorrelation": lag1_autocorrelation(e_dyn),
+        "detection_dynamics_err_correlation": error_correlation(e_detect[1:], e_dyn),
         "rms_deg_oracle_latent": rms(XS),
         "rms_deg_detection": rms(X),
         "rms_deg_detection_from_frame_1": rms(X[1:], slice(1, None)),

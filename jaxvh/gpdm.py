@@ -234,12 +234,19 @@ def residual_jacobian(model: GPDM, v: jax.Array, x: jax.Array):
     return jax.jacfwd(residual, has_aux=True)(x)
 
 
+def normal_inverse(J: jax.Array) -> jax.Array:
+    """(J^T J + 1e-6 I)^-1 (d, d) of a residual's Jacobian J (D, d): the unscaled
+    covariance of a least-squares estimate, regularised where J loses rank."""
+    d = J.shape[1]
+    return jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))
+
+
 def least_squares_variance(J: jax.Array, r: jax.Array) -> jax.Array:
     """s^2 tr((J^T J)^-1) / d (), s^2 = |r|^2 / (D - d): the classical variance per
     dimension of a least-squares estimate whose residual r (D,) has Jacobian J (D, d)."""
     D, d = J.shape
     s2 = jnp.sum(r ** 2) / (D - d)
-    return s2 * jnp.trace(jnp.linalg.inv(J.T @ J + 1e-6 * jnp.eye(d, dtype=J.dtype))) / d
+    return s2 * jnp.trace(normal_inverse(J)) / d
 
 
 def invert_variance(model: GPDM, v: jax.Array, x: jax.Array) -> jax.Array:

@@ -27,8 +27,9 @@ def _run(tr, params, seq, frames, key=0):
 # M1 and M2 (also tracked by the CI's demo smoke run) and the particles' orientation
 # run with -m slow, to keep the default run short.
 @pytest.mark.parametrize("method, orientation",
-                         [pytest.param(m, "training", marks=pytest.mark.slow)
-                          if m in ("M1", "M2") else (m, "training") for m in tracker.METHODS]
+                         [pytest.param(m, "training",
+                                       marks=[pytest.mark.slow] if m in ("M1", "M2") else [])
+                          for m in tracker.METHODS]
                          + [pytest.param("M5", "particles", marks=pytest.mark.slow)])
 def test_every_method_tracks_without_nan_and_finds_the_heading(method, orientation, trained,
                                                                test_seq):
