@@ -11,6 +11,17 @@ app = typer.Typer(help="jaxvh: 3-D pose tracking from multi-view silhouettes "
                   add_completion=False)
 
 
+def _checked_motion(motion: str) -> str:
+    """motion, once the clip loader accepts it (a usage error naming the shipped clips if not)."""
+    from jaxvh.synth import mocap
+
+    try:
+        mocap.load_clip(motion)
+    except ValueError as err:
+        raise typer.BadParameter(str(err), param_hint="--motion") from None
+    return motion
+
+
 @app.callback()
 def main() -> None:
     """jaxvh: 3-D pose tracking from multi-view silhouettes with visual hull constraints."""
@@ -20,15 +31,15 @@ def main() -> None:
 def demo(
     out: Path = typer.Option(Path("jaxvh-demo"), help="folder for the figures and results"),
     motion: str = typer.Option("dance_a", help="the motion clip (a DeepMimic name or path)"),
-    cameras: int = typer.Option(8, help="studio cameras on the ring (8; 4: the paper's subset)"),
+    cameras: int = typer.Option(8, min=1, help="studio cameras on the ring (8; 4: the paper's "
+                                               "subset)"),
     quick: bool = typer.Option(False, help="tiny sizes (a smoke test, as CI runs it)"),
     seed: int = typer.Option(0, help="seed of the subjects and the particle filter"),
 ) -> None:
     """Render a dance in a skirt, train, track with M1-M5, print errors and fps, save figures."""
     from jaxvh import demo as demo_run
 
-    if cameras < 1:
-        raise typer.BadParameter(f"--cameras must be a positive count, got {cameras}")
+    _checked_motion(motion)
     sizes = (dict(train_frames=40, test_frames=12, gpdm_steps=40, particles=64) if quick
              else dict(train_frames=300, test_frames=150, gpdm_steps=200, particles=256))
     result = demo_run.run(out, motion=motion, cameras=cameras, seed=seed, **sizes)
@@ -49,9 +60,10 @@ def synth(
     motion: str = typer.Option("dance_a", help="a DeepMimic clip name (e.g. dance_a, walk, "
                                               "jump) or the path of a clip file"),
     clothing: str = typer.Option("loose", help="tight or loose (a skirt)"),
-    cameras: int = typer.Option(8, help="studio cameras on the ring (8; 4: the paper's subset)"),
-    frames: int = typer.Option(300, help="frames at 30 fps"),
-    subject: int = typer.Option(0, help="subject index (0 = the training subject)"),
+    cameras: int = typer.Option(8, min=1, help="studio cameras on the ring (8; 4: the paper's "
+                                               "subset)"),
+    frames: int = typer.Option(300, min=1, help="frames at 30 fps"),
+    subject: int = typer.Option(0, min=0, help="subject index (0 = the training subject)"),
     seed: int = typer.Option(0, help="seed of the subjects' body, clothing and playback"),
     out: Path = typer.Option(Path("sequence.npz"), help="output file (compressed .npz)"),
 ) -> None:
@@ -60,8 +72,7 @@ def synth(
 
     if clothing not in ("tight", "loose"):
         raise typer.BadParameter("--clothing must be tight or loose")
-    if cameras < 1:
-        raise typer.BadParameter(f"--cameras must be a positive count, got {cameras}")
+    _checked_motion(motion)
     summary = studio.synth_command(motion, clothing, cameras, frames, subject, seed, out)
     typer.echo(f"{summary['frames']} frames x {summary['cameras']} cameras of "
                f"{summary['motion']} ({summary['clothing']}) in {summary['seconds']:.1f} s "
@@ -73,8 +84,8 @@ def train(
     sequence: Path = typer.Argument(..., exists=True, dir_okay=False,
                                    help="a training sequence written by `jaxvh synth`"),
     out: Path = typer.Option(Path("model.npz"), help="output model file"),
-    latent_dim: int = typer.Option(6, help="dimension d of the GPDM latent space"),
-    gpdm_steps: int = typer.Option(200, help="optimiser budget of the GPDM fit"),
+    latent_dim: int = typer.Option(6, min=1, help="dimension d of the GPDM latent space"),
+    gpdm_steps: int = typer.Option(200, min=1, help="optimiser budget of the GPDM fit"),
 ) -> None:
     """Learn a motion model (GPDM, RVMs, pose PCA) from a training sequence."""
     from jaxvh import model
@@ -105,9 +116,9 @@ def track(
     model_file: Path = typer.Option(..., "--model", exists=True, dir_okay=False,
                                     help="a model written by `jaxvh train`"),
     method: str = typer.Option("M5", help="M1 ... M5 (see README)"),
-    cameras: int = typer.Option(0, help="track with N evenly spaced cameras of the sequence's "
+    cameras: int = typer.Option(0, min=0, help="track with N evenly spaced cameras of the sequence's "
                                         "(4 of 8: the paper's subset; 0: all of them)"),
-    particles: int = typer.Option(256, help="particles (M4, M5)"),
+    particles: int = typer.Option(256, min=1, help="particles (M4, M5)"),
     inverse: str = typer.Option("refined", help="f^-1: refined (the RVM refined on the GPDM's "
                                                "map) or rvm (the paper's)"),
     likelihood: str = typer.Option("adaptive", help="likelihood width of M4/M5: adaptive (set "

@@ -27,3 +27,19 @@ def test_a_missing_input_file_is_refused_in_one_line_before_anything_loads(tmp_p
         assert result.exit_code == 2                   # click's usage error, no traceback
         assert "does not exist" in result.output
         assert isinstance(result.exception, SystemExit)   # not the loader's FileNotFoundError
+
+
+@pytest.mark.parametrize("args, message", [
+    (["demo", "--motion", "moonwalk"], "unknown motion 'moonwalk'"),
+    (["synth", "--motion", "moonwalk"], "available clips"),
+    (["synth", "--frames", "0"], "'--frames': Input should be greater than or equal to 1"),
+    (["demo", "--cameras", "0"], "'--cameras': Input should be greater than or equal to 1"),
+    (["track", "{empty}", "--model", "{empty}", "--particles", "0"],
+     "'--particles': Input should be greater than or equal to 1")])
+def test_bad_options_are_usage_errors_before_any_work(tmp_path, args, message):
+    empty = tmp_path / "empty.npz"           # exists: only the option is wrong
+    empty.touch()
+    result = CliRunner().invoke(app, [a.format(empty=empty) for a in args])
+    assert result.exit_code == 2                       # click's usage error, no traceback
+    assert isinstance(result.exception, SystemExit)
+    assert message in " ".join(result.output.split())  # rich wraps the box's lines
