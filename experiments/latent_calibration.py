@@ -77,15 +77,11 @@ def parse_args(argv):
     ap.add_argument("--out", type=Path, default=Path("latent_calibration"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
-    try:
-        a.clips = [tuple(kv.split("=", 1)) for kv in a.clips.split(",") if kv]
-    except ValueError:
-        ap.error(f"--clips must be motion=clip pairs, got {a.clips!r}")
+    a.clips = table1.clip_pairs(ap, a.clips)
     a.cameras = [int(c) for c in a.cameras.split(",") if c]
-    if (not a.clips or any(len(p) != 2 for p in a.clips) or not a.cameras
-            or any(c < 1 for c in a.cameras) or a.subjects < 1 or a.first_subject < 1
-            or a.frames < 2 or a.lag < 0):
-        ap.error("--clips motion=clip pairs, --cameras >= 1, --subjects, --first-subject "
+    if (not a.cameras or any(c < 1 for c in a.cameras) or a.subjects < 1
+            or a.first_subject < 1 or a.frames < 2 or a.lag < 0):
+        ap.error("--cameras >= 1, --subjects, --first-subject "
                  ">= 1, --frames >= 2, --lag >= 0")
     return a
 

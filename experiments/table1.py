@@ -49,6 +49,7 @@ from tqdm.auto import tqdm
 
 from jaxvh import carve, descriptor, evaluate, model, pca, rvm, synth, tracker
 from jaxvh.cameras import evenly_spaced
+from jaxvh.synth import mocap
 
 METHOD_NAMES = {"M1": "Direct detection", "M2": "D with PCA", "M3": "D with GPDM",
                 "M4": "T with GPDM", "M5": "Proposed method"}
@@ -60,6 +61,20 @@ PAPER = {  # the paper's Table 1, RMS degrees: [cameras][method] = (dance, exerc
 }
 PAPER_MOTIONS = ("dance", "exercise", "walking")
 TIGHT = ("exercise",)
+
+
+def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
+    """"motion=clip,..." -> [(motion, clip), ...]; a usage error (ap.error) for a malformed
+    pair or a clip the loader does not know."""
+    pairs = [tuple(kv.split("=", 1)) for kv in text.split(",") if kv]
+    if not pairs or any(len(p) != 2 for p in pairs):
+        ap.error(f"--clips must be motion=clip pairs, got {text!r}")
+    for _, clip in pairs:
+        try:
+            mocap.load_clip(clip)
+        except ValueError as err:
+            ap.error(f"--clips: {err}")
+    return pairs
 
 
 def parse_args(argv):
@@ -96,7 +111,7 @@ def parse_args(argv):
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
-    a.clips = dict(kv.split("=", 1) for kv in a.clips.split(",") if kv)
+    a.clips = dict(clip_pairs(ap, a.clips))
     a.methods = [m for m in a.methods.split(",") if m]
     a.cameras = [int(c) for c in a.cameras.split(",") if c]
     bad = [m for m in a.methods if m not in tracker.METHODS]

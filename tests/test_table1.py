@@ -21,6 +21,15 @@ def test_the_training_and_filter_seeds_follow_seed_unless_set():
     assert (a.seed, a.train_seed, a.filter_seed) == (3, 5, 7)
 
 
+@pytest.mark.parametrize("clips, message", [("dance=moonwalk", "unknown motion 'moonwalk'"),
+                                            ("dance_a", "motion=clip pairs")])
+def test_a_bad_clip_is_a_usage_error(capsys, clips, message):
+    with pytest.raises(SystemExit) as exit_:
+        table1.parse_args(["--clips", clips])
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
+
+
 def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
     """The first sequence a run renders is the training subject 0 of --train-seed; the
     test subjects, rendered after the model and the plans, keep --seed."""
