@@ -20,12 +20,13 @@ test subjects, at the TRUE heading (orientation errors stay out):
   and from mu_X(x*) of the last frame, the better of the two), the latent point of the
   true pose through the pose RVM and PCA: detection's error |x_in - x*|^2 / d against
   its least-squares variance (the ratio is the nu_scale that would calibrate it), and
-  the dynamics' one-step error |mu_X(x*_{t-1}) - x*_t|^2 / d against the variance the
-  tracker's prior assumes (the GPDM's sigma_n^2 + process_noise^2);
+  the dynamics' one-step error |mu_X(x*_{t-1}) - x*_t|^2 / d (of order 2,
+  |mu_X(x*_{t-1}, x*_{t-2}) - x*_t|^2 / d; `--dynamics-order`) against the variance
+  the tracker's prior assumes (the GPDM's sigma_n^2 + process_noise^2);
 - whether those errors are the white noise the tracker assumes: the lag-1
-  autocorrelation of the dynamics' error (first-order dynamics leave 1 - r^2 of it
-  after carrying r times the last frame's error, a second-order correction) and its
-  correlation with detection's error (which moves the best weight of the two);
+  autocorrelation of the dynamics' error (a persistent error is motion the dynamics
+  miss) and its correlation with detection's error (which moves the best weight of
+  the two);
 - the RMS joint-angle error (degrees) of x* (the floor of the latent chain), of x_in
   (detection, M3 at the true heading) and of k x_in + (1 - k) mu_X(x*_{t-1}), detection
   and the dynamics combined with the last frame known exactly: with the tracker's
@@ -74,6 +75,8 @@ def parse_args(argv):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lag", type=int, default=1,
                     help="bins in height and azimuth over which residuals may correlate")
+    ap.add_argument("--dynamics-order", type=int, default=1, choices=(1, 2),
+                    help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points")
     ap.add_argument("--out", type=Path, default=Path("latent_calibration"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
@@ -137,20 +140,33 @@ def error_correlation(a, b) -> float:
 
 
 @eqx.filter_jit
-def _frame(m: model.Model, weights, v, angles, x_last, first):
+def _frame(m: model.Model, weights, v, angles, history, first):
     """x_in = f^-1(v) (d,), its least-squares variance (), its sandwich variance () and
-    x* (d,), solved from x_in and from mu_X(x_last), where the dynamics carry the last
-    frame's x* (from mu_X(x_in) at the first frame, first () bool)."""
+    x* (d,), solved from x_in and from mu_X(history), where the dynamics carry the last
+    frames' x* (order, d), newest first (from mu_X of x_in at rest at the first frame,
+    first () bool)."""
     x_in = tracker.inverse(m, v, "refined")
     J, r = gpdm.residual_jacobian(m.gpdm, v, x_in)
-    carried = gpdm.mu_X(m.gpdm, jnp.where(first, x_in, x_last))
+    carried = gpdm.mu_X(m.gpdm, jnp.where(first, jnp.broadcast_to(x_in, history.shape),
+                                          history))
     x_star = oracle_latent(m, angles, jnp.stack([x_in, carried]))
     return (x_in, gpdm.least_squares_variance(J, r), sandwich_variance(J, r, weights),
             x_star)
 
 
 _poses = eqx.filter_jit(lambda m, X: jax.vmap(lambda x: tracker.pose_from_latent(m, x))(X))
-_predict = eqx.filter_jit(lambda m, X: jax.vmap(lambda x: gpdm.mu_X(m.gpdm, x))(X))
+_predict = eqx.filter_jit(lambda m, H: jax.vmap(lambda h: gpdm.mu_X(m.gpdm, h))(H))
+
+
+def paths(XS, order: int, t: int | None = None) -> np.ndarray:
+    """The dynamics' inputs from latent points XS (T, d): for frame t, (order, d) the
+    points before it, newest first (the first one repeated before the start); for every
+    frame 1..T-1 with t None, (T - 1, order, d)."""
+    XS = np.asarray(XS)
+    frames = np.arange(1, len(XS)) if t is None else np.array([t])
+    rows = np.maximum(frames[:, None] - 1 - np.arange(order), 0)
+    out = XS[rows]
+    return out if t is None else out[0]
 
 
 def calibrate(m: model.Model, seq, plan, weights, params, train_speed: float,
@@ -163,16 +179,17 @@ def calibrate(m: model.Model, seq, plan, weights, params, train_speed: float,
         V, _, _ = table1._hull_descriptor(plan, jnp.asarray(seq.frame_silhouettes(t)),
                                           jnp.float32(H), jnp.asarray([theta[t]], jnp.float32),
                                           config=m.config.descriptor)
-        x_last = XS[-1] if XS else np.zeros(m.latent_dim, np.float32)
+        history = (paths(XS, m.gpdm.order, t) if XS
+                   else np.zeros((m.gpdm.order, m.latent_dim), np.float32))
         x_in, ls, sw, x_star = _frame(m, weights, V[0],
                                       jnp.asarray(seq.joint_angles[t], jnp.float32),
-                                      jnp.asarray(x_last), jnp.bool_(t == 0))
+                                      jnp.asarray(history), jnp.bool_(t == 0))
         X.append(np.asarray(x_in)), LS.append(float(ls)), SW.append(float(sw))
         XS.append(np.asarray(x_star))
     X, LS, SW, XS = np.array(X), np.array(LS), np.array(SW), np.array(XS)
     d = X.shape[1]
     true = seq.joint_angles
-    pred = np.asarray(_predict(m, jnp.asarray(XS[:-1])))
+    pred = np.asarray(_predict(m, jnp.asarray(paths(XS, m.gpdm.order))))
     e_detect, e_dyn = X - XS, pred - XS[1:]    # (T, d), (T - 1, d)
     detect_err = (e_detect ** 2).sum(1) / d
     dyn_err = (e_dyn ** 2).sum(1) / d
@@ -216,7 +233,7 @@ def run(args) -> dict:
     for motion, clip in tqdm(args.clips, desc="clips"):
         clothing = "tight" if motion in table1.TIGHT else "loose"
         m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
-                                       args.seed)
+                                       args.seed, args.dynamics_order)
         weights = jnp.asarray(bartlett_weights(m.config.descriptor, args.lag), jnp.float32)
         train_speed = synth.make_subject(0, args.seed).speed
         plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.cameras)

@@ -107,6 +107,8 @@ def parse_args(argv):
                          "variance (default), or the paper's fixed nu")
     ap.add_argument("--params", default="",
                     help="tracker hyperparameter overrides, e.g. process_noise=0.2,nu=0.07")
+    ap.add_argument("--dynamics-order", type=int, default=1, choices=(1, 2),
+                    help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points")
     ap.add_argument("--diagnose-every", type=int, default=10,
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
@@ -134,15 +136,19 @@ def parse_args(argv):
     return a
 
 
-def model_stem(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int):
+def model_stem(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int,
+               order: int = 1):
     """OUT/models/ path, without suffix, of the motion's model (.npz) and summary (.json)."""
-    return out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}"
+    suffix = "" if order == 1 else f"-order{order}"
+    return out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}{suffix}"
 
 
-def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int):
-    """The motion's model from OUT/models/ or trained now (also when the cached file is
-    one this jaxvh cannot read); (Model, summary dict, digest of the model file)."""
-    stem = model_stem(out, motion, clip, clothing, frames, seed)
+def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int,
+                  order: int = 1):
+    """The motion's model (GPDM dynamics of `order`) from OUT/models/ or trained now
+    (also when the cached file is one this jaxvh cannot read); (Model, summary dict,
+    digest of the model file)."""
+    stem = model_stem(out, motion, clip, clothing, frames, seed, order)
     path, info = stem.with_suffix(".npz"), stem.with_suffix(".json")
     if path.is_file() and info.is_file():
         try:
@@ -154,7 +160,7 @@ def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int,
     path.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     seq = synth.generate(clip, clothing, 8, frames, 0, seed)
-    m, summary = model.train(seq, model.TrainConfig())
+    m, summary = model.train(seq, model.TrainConfig(dynamics_order=order))
     summary["render_and_train_s"] = round(time.perf_counter() - start, 2)
     model.save(m, path)
     info.write_text(json.dumps(summary, indent=1))
@@ -305,6 +311,7 @@ def run(args) -> dict:
                          "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles, "inverse": args.inverse,
                          "likelihood": args.likelihood,
+                         "dynamics_order": args.dynamics_order,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
                          "body_height": "the test subject's (given)",
@@ -318,7 +325,8 @@ def run(args) -> dict:
     for motion, clip in args.clips.items():
         clothing = "tight" if motion in TIGHT else "loose"
         m, summary, model_digest = trained_model(out, motion, clip, clothing,
-                                                 args.train_frames, args.train_seed)
+                                                 args.train_frames, args.train_seed,
+                                                 args.dynamics_order)
         result["training"][motion] = summary
         plans = sized_plans(clip, clothing, args.train_frames, args.train_seed, args.cameras)
         result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
@@ -410,7 +418,8 @@ def markdown(result: dict) -> str:
              f"{cfg.get('train_seed', cfg['seed'])}), seed {cfg['seed']} (particle filters: "
              f"{cfg.get('filter_seed', cfg['seed'])}), "
              f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
-             f"width {cfg.get('likelihood', 'fixed')}; clips "
+             f"width {cfg.get('likelihood', 'fixed')}, GPDM dynamics of order "
+             f"{cfg.get('dynamics_order', 1)}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
              + f"; tracker params {cfg['params']} (overrides: {cfg['param_overrides'] or 'none'}).",
              ""]

@@ -86,6 +86,9 @@ def train(
     out: Path = typer.Option(Path("model.npz"), help="output model file"),
     latent_dim: int = typer.Option(6, min=1, help="dimension d of the GPDM latent space"),
     gpdm_steps: int = typer.Option(200, min=1, help="optimiser budget of the GPDM fit"),
+    dynamics_order: int = typer.Option(1, min=1, max=2, help="the GPDM's dynamics on the last "
+                                                             "1 (the paper's) or 2 latent "
+                                                             "points"),
 ) -> None:
     """Learn a motion model (GPDM, RVMs, pose PCA) from a training sequence."""
     from jaxvh import model
@@ -93,10 +96,12 @@ def train(
 
     seq = studio.load(sequence)
     m, summary = model.train(seq, model.TrainConfig(latent_dim=latent_dim,
-                                                    gpdm_steps=gpdm_steps))
+                                                    gpdm_steps=gpdm_steps,
+                                                    dynamics_order=dynamics_order))
     model.save(m, out)
     rv = summary["relevance_vectors"]
-    typer.echo(f"{summary['frames']} frames -> latent dimension {summary['latent_dim']}, "
+    typer.echo(f"{summary['frames']} frames -> latent dimension {summary['latent_dim']} "
+               f"(dynamics of order {summary['dynamics_order']}), "
                f"pose dimensions {summary['pose_dim']}; GPDM objective "
                f"{summary['gpdm_objective']:.1f} after {summary['gpdm_steps']} steps")
     typer.echo("relevance vectors: " + ", ".join(f"{k} {v}" for k, v in rv.items()))

@@ -2,7 +2,9 @@
 
 Observation map  v = f(x) + noise,    K_V = RBF (unit variance) + white noise,
                  with per-dimension output scales W = diag(w);
-dynamics         x_t = g(x_{t-1}) + noise,  K_X = linear + RBF + white noise.
+dynamics         x_t = g(x_{t-1}) + noise,  K_X = linear + RBF + white noise,
+                 or, of order 2 (Wang et al.'s second-order model, `fit(order=2)`),
+                 x_t = g(x_{t-1}, x_{t-2}) + noise, K_X on the stacked [x_{t-1}, x_{t-2}].
 
 The objective is the negative log posterior of Wang et al.:
 
@@ -16,8 +18,8 @@ noise variance) of K_V and alpha = (RBF variance, inverse squared width, linear
 variance, inverse noise variance) of K_X carry the 1/theta priors, applied to
 theta itself (the MAP objective of Wang et al.; with the log parametrisation used
 for optimisation the priors are a penalty, not a density). Several training sequences are fitted at
-once: dynamics pairs (x_{t-1}, x_t) stay within a sequence and each sequence's
-first point gets an N(0, I) prior. V is centred by its mean mu_v; the dynamics have
+once: dynamics pairs (x_{t-1}, x_t) (of order 2, triples) stay within a sequence and
+each sequence's first point (first two) gets an N(0, I) prior. V is centred by its mean mu_v; the dynamics have
 zero prior mean (mu_x = 0; K_X's linear term carries the drift).
 
 Fitting runs in float64 inside `jax.enable_x64` (the global flag is left alone); the
@@ -66,8 +68,10 @@ class GPDMFitError(RuntimeError):
 
 class GPDMData(NamedTuple):
     """Training data. V (N, D) descriptors, centred; mean (D,) their mean mu_v;
-    t_prev, t_next (N - S,) int row indices of the dynamics pairs, within sequences;
-    starts (S,) int row index of each sequence's first frame."""
+    t_prev (M, order) int row indices of the dynamics inputs, newest first
+    (x_{t-1}, ..., x_{t-order}), and t_next (M,) of their targets x_t, within
+    sequences, M = N - S order; starts (S order,) int rows of each sequence's first
+    `order` frames (no dynamics input: the N(0, I) prior)."""
 
     V: jax.Array
     mean: jax.Array
@@ -88,12 +92,18 @@ class GPDMParams(eqx.Module):
 
 class GPDM(eqx.Module):
     """A fitted GPDM. X (N, d) latent training points; obs: V's posterior on X
-    (offset mu_v); dyn: the dynamics posterior on x_{t-1} -> x_t; log_w (D,)."""
+    (offset mu_v); dyn: the dynamics posterior on [x_{t-1}, ..., x_{t-order}] -> x_t;
+    log_w (D,)."""
 
     X: jax.Array
     obs: gp.GPPosterior
     dyn: gp.GPPosterior
     log_w: jax.Array
+
+    @property
+    def order(self) -> int:
+        """The dynamics' order: how many past latent points predict the next one."""
+        return self.dyn.X.shape[1] // self.X.shape[1]
 
     def astype(self, dtype) -> GPDM:
         """The same model with every float leaf cast to `dtype`."""
@@ -130,16 +140,29 @@ def _as_sequences(V) -> list[np.ndarray]:
     return out
 
 
-def prepare(V) -> GPDMData:
-    """Validate and stack training sequences: an (N, D) array or a list of (N_k, D)."""
+def prepare(V, order: int = 1) -> GPDMData:
+    """Validate and stack training sequences: an (N, D) array or a list of (N_k, D),
+    each longer than the dynamics' `order` (1 or 2)."""
+    if order not in (1, 2):
+        raise ValueError(f"dynamics order must be 1 or 2, got {order!r}")
     seqs = _as_sequences(V)
     lengths = np.array([len(s) for s in seqs])
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    t_prev = np.concatenate([b + np.arange(n - 1) for b, n in zip(starts, lengths)])
+    if lengths.min() <= order:
+        raise ValueError(f"dynamics of order {order} need sequences of at least {order + 1} "
+                         f"frames, got {lengths.min()}")
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    t_next = np.concatenate([b + np.arange(order, n) for b, n in zip(first, lengths)])
+    t_prev = t_next[:, None] - np.arange(1, order + 1)
+    starts = (first[:, None] + np.arange(order)).reshape(-1)
     Vcat = np.concatenate(seqs)
     mean = Vcat.mean(0)
     return GPDMData(jnp.asarray(Vcat - mean), jnp.asarray(mean), jnp.asarray(t_prev),
-                    jnp.asarray(t_prev + 1), jnp.asarray(starts))
+                    jnp.asarray(t_next), jnp.asarray(starts))
+
+
+def _dynamics_inputs(X: jax.Array, t_prev: jax.Array) -> jax.Array:
+    """The stacked inputs (M, order d) [x_{t-1}, ..., x_{t-order}] of rows t_prev (M, order)."""
+    return X[t_prev].reshape(t_prev.shape[0], -1)
 
 
 def init_params(data: GPDMData, d: int) -> GPDMParams:
@@ -176,8 +199,8 @@ def objective(params: GPDMParams, data: GPDMData, balanced: bool = False,
     D = data.V.shape[1]
     d = X.shape[1]
     nl_v = -gp.log_marginal_likelihood(params.kernel_v, X, data.V, params.log_w, jitter)
-    nl_x = -gp.log_marginal_likelihood(params.kernel_x, X[data.t_prev], X[data.t_next],
-                                       None, jitter)
+    nl_x = -gp.log_marginal_likelihood(params.kernel_x, _dynamics_inputs(X, data.t_prev),
+                                       X[data.t_next], None, jitter)
     nl_x = nl_x + 0.5 * jnp.sum(X[data.starts] ** 2)
     lam = D / d if balanced else 1.0
     return nl_v + lam * nl_x + _neg_log_hyperprior(params)
@@ -193,7 +216,8 @@ def posterior(params: GPDMParams, data: GPDMData, jitter: float = gp.DEFAULT_JIT
     """The fitted model of `params`: factors of K_V and K_X, ready for prediction."""
     X = params.X
     obs = gp.condition(params.kernel_v, X, data.V + data.mean, offset=data.mean, jitter=jitter)
-    dyn = gp.condition(params.kernel_x, X[data.t_prev], X[data.t_next], jitter=jitter)
+    dyn = gp.condition(params.kernel_x, _dynamics_inputs(X, data.t_prev), X[data.t_next],
+                       jitter=jitter)
     return GPDM(X, obs, dyn, params.log_w)
 
 
@@ -258,9 +282,14 @@ def invert_variance(model: GPDM, v: jax.Array, x: jax.Array) -> jax.Array:
     return least_squares_variance(*residual_jacobian(model, v, x))
 
 
-def mu_X(model: GPDM, x: jax.Array) -> jax.Array:
-    """Dynamics mean, x_{t-1} -> x_t, eq. (7); (d,) -> (d,)."""
-    return model.dyn.mean(x)
+def mu_X(model: GPDM, history: jax.Array) -> jax.Array:
+    """Dynamics mean, eq. (7): the last `model.order` latent points, newest first,
+    (order, d) [x_{t-1}, x_{t-2}] (or (d,) x_{t-1} for order 1) -> x_t (d,)."""
+    d = model.X.shape[1]
+    if history.size != model.order * d:
+        raise ValueError(f"mu_X of order {model.order} takes {model.order} latent points of "
+                         f"dimension {d}, got shape {history.shape}")
+    return model.dyn.mean(history.reshape(-1))
 
 
 def dynamics_noise(model: GPDM) -> jax.Array:
@@ -291,10 +320,12 @@ def _solver(name: str, rtol: float, atol: float, progress: bool):
     raise ValueError(f"solver must be 'lbfgs' or 'bfgs', got {name!r}")
 
 
-def fit(V, d: int = 6, *, balanced: bool = False, max_steps: int = 200, solver: str = "lbfgs",
+def fit(V, d: int = 6, *, order: int = 1, balanced: bool = False, max_steps: int = 200,
+        solver: str = "lbfgs",
         rtol: float = 1e-8, atol: float = 1e-8, jitter: float = gp.DEFAULT_JITTER,
         progress: bool = True) -> tuple[GPDM, FitInfo]:
-    """Fit a GPDM to V, an (N, D) array or a list of (N_k, D) sequences; latent dim d.
+    """Fit a GPDM to V, an (N, D) array or a list of (N_k, D) sequences; latent dim d,
+    dynamics of `order` 1 (the paper's (7)) or 2 (on the last two points).
 
     Optimises X and the hyperparameters jointly in float64 for at most `max_steps`
     optimiser steps (function + gradient evaluations; a tqdm bar ticks per step).
@@ -312,7 +343,7 @@ def fit(V, d: int = 6, *, balanced: bool = False, max_steps: int = 200, solver: 
     # solves, the initial PCA) and XLA's threads otherwise contend for the cores
     # (on the 2-core benchmark machine this alone took the fit from 1.9 to 1.5 s)
     with jax.enable_x64(True), gp.one_blas_thread():
-        data = prepare(V)
+        data = prepare(V, order)
         params = init_params(data, d)
         dyn0, static = eqx.partition(params, _trainable(params))
         bar = tqdm(total=max_steps, desc="GPDM fit", disable=not progress, leave=False)

@@ -49,7 +49,11 @@ class TrainConfig(NamedTuple):
     2.1-4.7 degrees, more than direct detection errs; chosen on validation subjects);
     rvm_capacity: most active basis functions of each RVM (the summary's `rvm_full`
     names the maps that used all of them; on the studio f^-1 and the direct map do,
-    and no cap, 136-210 relevance vectors, changed no validation error measurably)."""
+    and no cap, 136-210 relevance vectors, changed no validation error measurably);
+    dynamics_order: the GPDM's dynamics on the last 1 (the paper's (7)) or 2 latent
+    points (see the README's Table 1 notes: a clip played forwards and backwards
+    visits each pose in both directions, which first-order dynamics cannot tell
+    apart)."""
 
     latent_dim: int = 6
     gpdm_steps: int = 200
@@ -57,6 +61,7 @@ class TrainConfig(NamedTuple):
     pose_cumulative: float = 0.995
     rvm_capacity: int = 128
     descriptor: DescriptorConfig = DescriptorConfig()
+    dynamics_order: int = 1   # last: files written before it decode with the default
 
 
 class Model(eqx.Module):
@@ -155,7 +160,8 @@ def train(sequence, config: TrainConfig = TrainConfig(), *, progress: bool = Tru
     if V.shape[0] != angles.shape[0]:
         raise ValueError(f"{V.shape[0]} descriptors for {angles.shape[0]} pose frames")
     with jax.enable_x64(True):
-        model_gpdm, gpdm_info = gpdm.fit(V, config.latent_dim, balanced=config.balanced,
+        model_gpdm, gpdm_info = gpdm.fit(V, config.latent_dim, order=config.dynamics_order,
+                                         balanced=config.balanced,
                                          max_steps=config.gpdm_steps, progress=progress)
         X = np.asarray(model_gpdm.X, np.float64)
         pose_space = pca.fit(angles, config.pose_cumulative)
@@ -183,7 +189,8 @@ def train(sequence, config: TrainConfig = TrainConfig(), *, progress: bool = Tru
     )
     summary = {
         "frames": int(V.shape[0]), "descriptor_dim": int(V.shape[1]),
-        "latent_dim": int(config.latent_dim), "pose_dim": int(pose_space.components.shape[0]),
+        "latent_dim": int(config.latent_dim), "dynamics_order": int(config.dynamics_order),
+        "pose_dim": int(pose_space.components.shape[0]),
         "gpdm_objective": float(gpdm_info.objective), "gpdm_steps": int(gpdm_info.steps),
         "relevance_vectors": {k: int(v[0].n_relevance) for k, v in fits.items()},
         "rvm_full": sorted(k for k, v in fits.items() if v[1].full),

@@ -32,7 +32,8 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
 7. the weighted mean of the particles -> RVM -> pose latent -> PCA inverse -> angles;
 8. systematic resampling when the effective sample size falls under
    `ess_threshold * n_particles` (else the weights carry over), then the next frame's
-   predictive prior: a Gaussian around mu_X (7) of each particle, of variance
+   predictive prior: a Gaussian around mu_X (7) of each particle (with a GPDM of
+   order 2, of the particle and the point before it on its path), of variance
    sigma_n^2 + process_noise^2 (the GPDM's learned dynamics noise, its prediction
    x_t ~ N(mu_X, sigma_n^2 I) at the training points, plus an extra diffusion; the
    paper shifts by (7) and names no noise; sigma_n ranks motions by how
@@ -202,17 +203,21 @@ class TrackerState(NamedTuple):
     """key; particles (P, d) latent points drawn for this frame from the predictive
     prior, the Gaussian mixture sum_j w_j N(x; prior_means_j, prior_spread^2 I) with
     prior_means (P, d), log-weights log_weights (P,) (normalised) and prior_spread ()
-    latent std; last_input (d,) f^-1 of the last usable hull; theta_step () int32
-    index of the last orientation candidate; rival_evidence () the decayed sum of
-    how far the best candidate outside the window beat the best inside it; lost ()
-    bool: re-seed and search the full circle at the next good frame."""
+    latent std; history (P, order - 1, d) the points before each particle on its
+    path, newest first (what the GPDM's dynamics of that order read besides it; none
+    for the paper's order 1); last_inputs (order, d) f^-1 of the last usable hulls,
+    newest first; theta_step () int32 index of the last orientation candidate;
+    rival_evidence () the decayed sum of how far the best candidate outside the
+    window beat the best inside it; lost () bool: re-seed and search the full circle
+    at the next good frame."""
 
     key: jax.Array
     particles: jax.Array
     prior_means: jax.Array
     log_weights: jax.Array
     prior_spread: jax.Array
-    last_input: jax.Array
+    history: jax.Array
+    last_inputs: jax.Array
     theta_step: jax.Array
     rival_evidence: jax.Array
     lost: jax.Array
@@ -395,11 +400,13 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
     (or with an unusable one), the first `step` seeds them."""
     d = tracker.model.latent_dim
     P = tracker.n_particles
+    order = tracker.model.gpdm.order
     state = TrackerState(key=key, particles=jnp.zeros((P, d), jnp.float32),
                          prior_means=jnp.zeros((P, d), jnp.float32),
                          log_weights=jnp.full(P, -jnp.log(P), jnp.float32),
                          prior_spread=jnp.asarray(params.seed_spread, jnp.float32),
-                         last_input=jnp.zeros(d, jnp.float32),
+                         history=jnp.zeros((P, order - 1, d), jnp.float32),
+                         last_inputs=jnp.zeros((order, d), jnp.float32),
                          theta_step=jnp.int32(0), rival_evidence=jnp.float32(0.0),
                          lost=jnp.bool_(True))
     if first_silhouettes is None:
@@ -415,7 +422,8 @@ def _seed(tracker, params, state, silhouettes):
     x_in = inverse(tracker.model, V[step_idx], tracker.inverse)
     seeded = _seeded(state._replace(key=key), params, x_in,
                      _around(params, sub, x_in, tracker.n_particles))
-    seeded = seeded._replace(last_input=x_in, theta_step=step_idx)
+    seeded = seeded._replace(last_inputs=jnp.broadcast_to(x_in, state.last_inputs.shape),
+                             theta_step=step_idx)
     return jax.tree.map(lambda new, old: jnp.where(valid, new, old), seeded,
                         state._replace(key=key))._replace(lost=~valid)
 
@@ -428,10 +436,17 @@ def _around(params, key, x_in, n: int):
     return x_in + params.seed_spread * jax.random.normal(key, (n, x_in.shape[0]), x_in.dtype)
 
 
+def _at_rest(points, history):
+    """Histories like `history` (P, order - 1, d) for points (P, d) that stood still."""
+    return jnp.broadcast_to(points[:, None], history.shape)
+
+
 def _seeded(state, params, x_in, seeds):
-    """The state whose predictive prior is N(x_in, seed_spread^2 I), drawn as seeds (P, d)."""
+    """The state whose predictive prior is N(x_in, seed_spread^2 I), drawn as seeds (P, d)
+    (each at rest: its history is itself)."""
     P = seeds.shape[0]
     return state._replace(particles=seeds, prior_means=jnp.broadcast_to(x_in, seeds.shape),
+                          history=_at_rest(seeds, state.history),
                           log_weights=jnp.full(P, -jnp.log(P), seeds.dtype),
                           prior_spread=jnp.asarray(params.seed_spread, seeds.dtype))
 
@@ -462,18 +477,21 @@ def visual_hull_constraint(v, f, c, c_in, penalty_const):
 
 
 def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in, valid):
-    """This frame's particles (P, d) and log p(x_i) - log q(x_i) (P,), given f^-1 of
-    the hull x_in (d,) and whether the hull is usable, valid () bool.
+    """This frame's particles (P, d), their histories (P, order - 1, d) and log p(x_i) -
+    log q(x_i) (P,), given f^-1 of the hull x_in (d,) and whether the hull is usable,
+    valid () bool.
 
     The proposal q draws each particle from the predictive prior of `state` (one of
     its components, uniformly: the state's particles) or, with probability
     detection_fraction (0 on an unusable frame), from N(x_in, seed_spread^2 I); when
     the track is lost it draws them all there (a re-seed, whose prior is that
     Gaussian). The prior p mixes the predictive prior with a jump, with probability
-    jump_probability, to where the dynamics carry the last frame's f^-1,
-    N(mu_X(last_input), (seed_spread^2 + prior_spread^2) I): the pose may leave the
+    jump_probability, to where the dynamics carry the last frames' f^-1,
+    N(mu_X(last_inputs), (seed_spread^2 + prior_spread^2) I): the pose may leave the
     cloud for two detections that agree. Without it, a particle drawn around x_in
-    far from a lost cloud would get no weight."""
+    far from a lost cloud would get no weight. A particle drawn from the prior keeps
+    its component's history; one drawn around x_in takes the last frames' f^-1 as
+    its own (its own position when the track was lost)."""
     P = state.particles.shape[0]
     k_seed, k_detect = jax.random.split(key)
     around_input = _around(params, k_seed, x_in, P)
@@ -482,17 +500,20 @@ def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in,
     detect = jnp.where(valid, params.detection_fraction, 0.0)
     drawn = jax.random.uniform(k_detect, (P,)) < detect
     particles = jnp.where(drawn[:, None], around_input, prior.particles)
+    input_history = jnp.where(state.lost, _at_rest(around_input, state.history),
+                              jnp.broadcast_to(state.last_inputs[:-1], state.history.shape))
+    history = jnp.where(drawn[:, None, None], input_history, prior.history)
 
     log_n = _log_gaussian(particles[:, None], prior.prior_means[None], prior.prior_spread)
     dynamics = jax.scipy.special.logsumexp(prior.log_weights[None] + log_n, axis=1)
     uniform = jax.scipy.special.logsumexp(log_n, axis=1) - jnp.log(P)
     eps = params.jump_probability
     jump_spread = jnp.sqrt(params.seed_spread**2 + prior.prior_spread**2)
-    jump = _log_gaussian(particles, gpdm.mu_X(model.gpdm, prior.last_input), jump_spread)
+    jump = _log_gaussian(particles, gpdm.mu_X(model.gpdm, prior.last_inputs), jump_spread)
     log_p = jnp.logaddexp(jnp.log1p(-eps) + dynamics, jnp.log(eps) + jump)
     log_q = jnp.logaddexp(jnp.log1p(-detect) + uniform,
                           jnp.log(detect) + _log_gaussian(particles, x_in, params.seed_spread))
-    return particles, log_p - log_q
+    return particles, history, log_p - log_q
 
 
 def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouettes):
@@ -522,7 +543,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
 
     if tracker.method in ("M4", "M5"):
         nu = likelihood_width(tracker, params, v, x_in)
-        particles, log_ratio = propose(model, params, state, k_seed, x_in, valid)
+        particles, history, log_ratio = propose(model, params, state, k_seed, x_in, valid)
         f, c = f_of(particles), c_all(particles)
         if tracker.method == "M5":
             v_carved, penalty = visual_hull_constraint(v, f, c, c_of(x_in, params.w_input),
@@ -542,15 +563,17 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         angles = pose_from_latent(model, latent)
         ess = 1.0 / jnp.sum(weights ** 2)
         # Predict the next frame: resample when the effective sample size is low, then
-        # each particle's component is mu_X (7) of it, spread by the GPDM's dynamics
-        # noise plus process_noise.
+        # each particle's component is mu_X (7) of it (and of its history), spread by
+        # the GPDM's dynamics noise plus process_noise.
         idx = _systematic_resample(k_resample, jax.lax.stop_gradient(log_w), P)
         do_resample = ess < params.ess_threshold * P
         ancestors = jnp.where(do_resample, idx, jnp.arange(P))
-        means = jax.vmap(lambda x: gpdm.mu_X(model.gpdm, x))(particles[ancestors])
+        paths = jnp.concatenate([particles[ancestors][:, None], history[ancestors]], 1)
+        means = jax.vmap(lambda h: gpdm.mu_X(model.gpdm, h))(paths)
         spread = jnp.sqrt(params.process_noise**2 + gpdm.dynamics_noise(model.gpdm))
         noise = jax.random.normal(k_noise, particles.shape, particles.dtype)
         new_prior = state._replace(particles=means + spread * noise, prior_means=means,
+                                   history=paths[:, :-1],
                                    log_weights=jnp.where(do_resample, -jnp.log(P), log_w),
                                    prior_spread=spread.astype(particles.dtype))
     else:
@@ -567,7 +590,9 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
             angles, latent = pose_from_latent(model, x_in), x_in
 
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
-    new_state = new_prior._replace(key=key, last_input=jnp.where(valid, x_in, state.last_input),
+    inputs = jnp.concatenate([x_in[None], state.last_inputs[:-1]])
+    new_state = new_prior._replace(key=key,
+                                   last_inputs=jnp.where(valid, inputs, state.last_inputs),
                                    theta_step=theta_step, rival_evidence=evidence,
                                    lost=~valid)
     return new_state, Estimate(angles, latent, theta, valid, ess, overflow,

@@ -1,5 +1,7 @@
+import functools
 import itertools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,8 +20,17 @@ def noisy_circle(N=100, D=30, seed=0):
     return np.tanh(Z @ A) + 0.5 * np.sin(Z @ B) + 0.01 * rng.normal(size=(N, D))
 
 
-def _np_objective(p, V_seqs, balanced):
-    """Wang et al.'s negative log posterior from dense numpy matrices."""
+def _np_dynamics_gram(kx, A):
+    """K_X (linear + RBF + white) of the inputs A (M, q) in dense numpy, no jitter."""
+    lin, rbf, white = (np.exp(float(k.log_variance)) for k in (kx.k1.k1, kx.k1.k2, kx.k2))
+    ils = np.exp(np.asarray(kx.k1.k2.log_inv_lengthscale, np.float64))
+    return (lin * A @ A.T + rbf * np.exp(-0.5 * (((A[:, None] - A[None]) * ils) ** 2).sum(-1))
+            + white * np.eye(len(A)))
+
+
+def _np_objective(p, V_seqs, balanced, order=1):
+    """Wang et al.'s negative log posterior from dense numpy matrices (dynamics on the
+    last `order` points, stacked newest first)."""
     V = np.concatenate(V_seqs)
     V = V - V.mean(0)
     X = np.asarray(p.X)
@@ -37,14 +48,14 @@ def _np_objective(p, V_seqs, balanced):
             + 0.5 * np.trace(np.linalg.solve(Kv, (V * w) @ (V * w).T)) - N * np.log(w).sum()
             + 0.5 * N * D * np.log(2 * np.pi))
     starts = np.cumsum([0] + [len(s) for s in V_seqs])
-    prev = np.concatenate([np.arange(a, b - 1) for a, b in itertools.pairwise(starts)])
-    Xi, Xo = X[prev], X[prev + 1]
+    pairs = [(np.concatenate([X[t - k] for k in range(1, order + 1)]), X[t])
+             for a, b in itertools.pairwise(starts) for t in range(a + order, b)]
+    Xi, Xo = np.array([i for i, _ in pairs]), np.array([o for _, o in pairs])
+    first = np.concatenate([np.arange(a, a + order) for a in starts[:-1]])
     lin, rx, wx = kx.k1.k1, kx.k1.k2, kx.k2
-    Kx = (np.exp(lin.log_variance) * Xi @ Xi.T
-          + rbf(Xi, Xi, np.exp(rx.log_variance), np.exp(rx.log_inv_lengthscale))
-          + (np.exp(wx.log_variance) + 1e-6) * np.eye(len(Xi)))
+    Kx = _np_dynamics_gram(kx, Xi) + 1e-6 * np.eye(len(Xi))
     nl_x = (0.5 * d * np.linalg.slogdet(Kx)[1] + 0.5 * np.trace(np.linalg.solve(Kx, Xo @ Xo.T))
-            + 0.5 * len(Xi) * d * np.log(2 * np.pi) + 0.5 * (X[starts[:-1]] ** 2).sum())
+            + 0.5 * len(Xi) * d * np.log(2 * np.pi) + 0.5 * (X[first] ** 2).sum())
     beta = [np.exp(2 * kv.k1.log_inv_lengthscale), 1 / np.exp(kv.k2.log_variance)]
     alpha = [np.exp(rx.log_variance), np.exp(2 * rx.log_inv_lengthscale), np.exp(lin.log_variance),
              1 / np.exp(wx.log_variance)]
@@ -58,18 +69,19 @@ def _two_sequences():
     return [V[:9], V[9:]]
 
 
-@pytest.mark.parametrize("balanced", [False, True])
-def test_gpdm_objective_matches_dense_numpy(x64, balanced):
+@pytest.mark.parametrize("balanced, order", [(False, 1), (True, 1), (False, 2), (True, 2)])
+def test_gpdm_objective_matches_dense_numpy(x64, balanced, order):
     seqs = _two_sequences()
-    data = gpdm.prepare(seqs)
+    data = gpdm.prepare(seqs, order)
     p = gpdm.init_params(data, 2)
     p = jax.tree.map(lambda a: a + 0.1, p)  # off the initial values
     got = gpdm.objective(p, data, balanced)
-    np.testing.assert_allclose(got, _np_objective(p, seqs, balanced), rtol=1e-10)
+    np.testing.assert_allclose(got, _np_objective(p, seqs, balanced, order), rtol=1e-10)
 
 
-def test_gpdm_grad_matches_finite_differences(x64):
-    data = gpdm.prepare(_two_sequences())
+@pytest.mark.parametrize("order", [1, 2])
+def test_gpdm_grad_matches_finite_differences(x64, order):
+    data = gpdm.prepare(_two_sequences(), order)
     p = gpdm.init_params(data, 2)
     check_grads(lambda q: gpdm.objective(q, data, True), (p,), order=1, modes=["rev"], eps=1e-5)
 
@@ -108,6 +120,48 @@ def test_gpdm_mu_X_steps_to_next_point(fitted):
     err = jnp.linalg.norm(nxt - model.X[1:], axis=1).mean()
     step = jnp.linalg.norm(model.X[1:] - model.X[:-1], axis=1).mean()
     assert float(err) < 0.5 * float(step)
+
+
+def test_second_order_dynamics_tell_the_direction_of_a_path_played_back_and_forth():
+    """An arc played forwards, then backwards, and so on (as the studio plays a clip
+    that does not wrap), with the latent points on the arc itself, passes every point
+    in both directions: first-order dynamics can only predict the average of the two
+    next points there (zero motion), second-order ones read the direction from the
+    point before. One-step errors at the training points, in units of the step."""
+    s = np.abs(((np.arange(81) * 0.1) % 2.0) - 1.0)            # 0 -> 1 -> 0 -> ...
+    X = np.stack([np.cos(2.5 * s), np.sin(2.5 * s)], 1)
+    V = np.tanh(X @ np.random.default_rng(1).normal(size=(2, 12)))
+    errors = {}
+    for order in (1, 2):
+        data = gpdm.prepare(V, order)
+        params = eqx.tree_at(lambda p: p.X, gpdm.init_params(data, 2), jnp.asarray(X))
+        model = gpdm.posterior(params, data)
+        hist = np.stack([X[order - 1 - k:len(X) - 1 - k] for k in range(order)], 1)
+        nxt = np.asarray(jax.vmap(functools.partial(gpdm.mu_X, model))(jnp.asarray(hist)))
+        step = np.linalg.norm(X[1:] - X[:-1], axis=1).mean()
+        errors[order] = np.linalg.norm(nxt - X[order:], axis=1).mean() / step
+        assert model.order == order
+        # mu_X is the closed-form GP mean k(h, H) K^-1 X_next on the stacked inputs H
+        inputs = hist.reshape(len(hist), -1)
+        K = _np_dynamics_gram(params.kernel_x, inputs)
+        cross = K - np.exp(float(params.kernel_x.k2.log_variance)) * np.eye(len(inputs))
+        np.testing.assert_allclose(nxt, cross @ np.linalg.solve(K + 1e-6 * np.eye(len(K)),
+                                                                X[order:]), atol=2e-4)
+    assert errors[1] > 0.5, errors              # about one step off, half the time
+    assert errors[2] < 0.25 * errors[1], errors   # off only at the turns, 1 frame in 10
+
+
+def test_mu_X_refuses_a_history_of_the_wrong_length(fitted):
+    _, model, _ = fitted
+    with pytest.raises(ValueError, match="order 1 takes 1 latent points"):
+        gpdm.mu_X(model, model.X[:2])
+
+
+@pytest.mark.parametrize("order, match", [(3, "order must be 1 or 2"),
+                                          (2, "at least 3 frames")])
+def test_gpdm_prepare_rejects_an_order(order, match):
+    with pytest.raises(ValueError, match=match):
+        gpdm.prepare([noisy_circle(N=10, D=3), noisy_circle(N=2, D=3)], order)
 
 
 @pytest.mark.parametrize("bad, match", [

@@ -77,6 +77,23 @@ def test_model_file_roundtrip(trained, tmp_path):
     np.testing.assert_array_equal(gpdm.mu_V(back.gpdm, x), gpdm.mu_V(m.gpdm, x))
 
 
+def test_a_file_written_before_the_dynamics_order_reads_as_order_1(trained, tmp_path):
+    """TrainConfig gained dynamics_order last: a file whose config lacks it (as every
+    file written before) decodes with the default, the paper's first order."""
+    _, m, _ = trained
+    model.save(m, tmp_path / "m.npz")
+    with np.load(tmp_path / "m.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    header = json.loads(arrays["header"].tobytes())
+    config = header["tree"]["fields"]["config"]
+    assert config["tuple"][-1] == {"value": 1}
+    config["tuple"] = config["tuple"][:-1]
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    np.savez(tmp_path / "before.npz", **arrays)
+    back = model.load(tmp_path / "before.npz")
+    assert back.config.dynamics_order == 1 and back.gpdm.order == 1
+
+
 def test_foreign_corrupt_newer_and_older_model_files_are_rejected(trained, tmp_path):
     _, m, _ = trained
     (tmp_path / "text.npz").write_text("hello")

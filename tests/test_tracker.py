@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxvh import gpdm, rvm, synth, tracker
+from jaxvh import gpdm, model, rvm, synth, tracker
 
 
 @pytest.fixture(scope="module")
@@ -193,11 +193,48 @@ def test_particles_move_by_the_gpdm_dynamics_noise_plus_process_noise(extra, tra
     assert np.var(moved) == pytest.approx(expected, rel=0.1)     # 3072 samples: +-2.6 %
 
 
+@pytest.fixture(scope="module")
+def trained_second_order(trained):
+    """The walking model of `trained`, its GPDM's dynamics of order 2."""
+    seq, _, _ = trained
+    m, _ = model.train(seq, model.TrainConfig(gpdm_steps=60, dynamics_order=2),
+                       progress=False)
+    return m
+
+
+def test_second_order_prior_reads_each_particle_and_the_point_before_it(
+        trained_second_order, test_seq):
+    """With dynamics of order 2 the predictive prior of a particle at x0 whose path came
+    from x_before is centred on mu_X([x0, x_before]), the closed-form GP mean checked
+    in test_gpdm, and x0 becomes the history of its successor; a sequence, an empty
+    frame in it included, tracks without NaN."""
+    m = trained_second_order
+    assert m.gpdm.order == 2 and m.config.dynamics_order == 2
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                              body_height=test_seq.subject.height, n_particles=64)
+    params = tracker.default_params()._replace(detection_fraction=jnp.float32(0.0))
+    frames = [test_seq.frame_silhouettes(t) for t in range(test_seq.n_frames)]
+    state = tracker.init(tr, params, jax.random.key(1), frames[0])
+    assert state.history.shape == (64, 1, m.latent_dim)
+    assert state.last_inputs.shape == (2, m.latent_dim)
+    x0, x_before = m.gpdm.X[10], m.gpdm.X[9]
+    state = state._replace(particles=jnp.broadcast_to(x0, state.particles.shape),
+                           history=jnp.broadcast_to(x_before, state.history.shape))
+    new, _ = tracker.step_jit(tr, params, state, jnp.asarray(frames[0]))
+    centre = np.asarray(gpdm.mu_X(m.gpdm, jnp.stack([x0, x_before])))
+    np.testing.assert_allclose(np.asarray(new.prior_means), np.broadcast_to(centre, (64, 6)),
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(new.history)[:, 0], np.broadcast_to(x0, (64, 6)))
+    frames[12] = np.zeros_like(frames[12])
+    est = _run(tr, tracker.default_params(), test_seq, frames)
+    assert np.all(np.isfinite(est.joint_angles)) and not est.valid[12]
+
+
 def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
     """Weighted by exp(log p - log q), the proposed particles (a share drawn around
     f^-1, broad enough to cover the jump target) estimate the prior's first two
     moments in closed form: a mixture of the three-centre predictive prior (weight
-    1 - eps) and the jump target N(mu_X(last_input), (seed_spread^2 + spread^2) I)."""
+    1 - eps) and the jump target N(mu_X(last_inputs), (seed_spread^2 + spread^2) I)."""
     _, m, _ = trained
     P, d = 3000, m.latent_dim
     rng = np.random.default_rng(0)
@@ -211,7 +248,8 @@ def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
     state = tracker.TrackerState(
         key=jax.random.key(0), particles=jnp.asarray(means + spread * rng.normal(size=(P, d))),
         prior_means=jnp.asarray(means), log_weights=jnp.asarray(log_w, jnp.float32),
-        prior_spread=jnp.float32(spread), last_input=last_input, theta_step=jnp.int32(0),
+        prior_spread=jnp.float32(spread), history=jnp.zeros((P, 0, d)),
+        last_inputs=last_input[None], theta_step=jnp.int32(0),
         rival_evidence=jnp.float32(0.0), lost=jnp.bool_(False))
     eps, share = 0.2, 0.3
     params = tracker.default_params()._replace(jump_probability=jnp.float32(eps),
@@ -219,7 +257,8 @@ def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
                                                seed_spread=jnp.float32(seed_spread))
     target = np.asarray(gpdm.mu_X(m.gpdm, last_input), np.float64)
     x_in = jnp.asarray(target + 0.1, jnp.float32)
-    x, log_ratio = tracker.propose(m, params, state, jax.random.key(3), x_in, jnp.bool_(True))
+    x, _, log_ratio = tracker.propose(m, params, state, jax.random.key(3), x_in,
+                                      jnp.bool_(True))
     drawn = np.any(np.asarray(x) != np.asarray(state.particles), axis=1)
     assert 0.27 < drawn.mean() < 0.33                   # 3000 draws: +-0.025 at 3 sigma
     x, w = np.asarray(x, np.float64), np.exp(np.asarray(log_ratio, np.float64))
