@@ -107,12 +107,14 @@ def parse_args(argv):
                          "variance (default), or the paper's fixed nu")
     ap.add_argument("--params", default="",
                     help="tracker hyperparameter overrides, e.g. process_noise=0.2,nu=0.07")
-    ap.add_argument("--dynamics-order", type=int, default=1, choices=(1, 2),
-                    help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points")
+    ap.add_argument("--dynamics-order", default="auto", choices=("1", "2", "auto"),
+                    help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
+                         "or auto (default): the better fit of the two")
     ap.add_argument("--diagnose-every", type=int, default=10,
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
+    a.dynamics_order = a.dynamics_order if a.dynamics_order == "auto" else int(a.dynamics_order)
     a.clips = dict(clip_pairs(ap, a.clips))
     a.methods = [m for m in a.methods.split(",") if m]
     a.cameras = [int(c) for c in a.cameras.split(",") if c]
@@ -137,14 +139,13 @@ def parse_args(argv):
 
 
 def model_stem(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int,
-               order: int = 1):
+               order: int | str = "auto"):
     """OUT/models/ path, without suffix, of the motion's model (.npz) and summary (.json)."""
-    suffix = "" if order == 1 else f"-order{order}"
-    return out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}{suffix}"
+    return out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}-dynamics{order}"
 
 
 def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int,
-                  order: int = 1):
+                  order: int | str = "auto"):
     """The motion's model (GPDM dynamics of `order`) from OUT/models/ or trained now
     (also when the cached file is one this jaxvh cannot read); (Model, summary dict,
     digest of the model file)."""
@@ -418,7 +419,7 @@ def markdown(result: dict) -> str:
              f"{cfg.get('train_seed', cfg['seed'])}), seed {cfg['seed']} (particle filters: "
              f"{cfg.get('filter_seed', cfg['seed'])}), "
              f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
-             f"width {cfg.get('likelihood', 'fixed')}, GPDM dynamics of order "
+             f"width {cfg.get('likelihood', 'fixed')}, GPDM dynamics order "
              f"{cfg.get('dynamics_order', 1)}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
              + f"; tracker params {cfg['params']} (overrides: {cfg['param_overrides'] or 'none'}).",
@@ -506,7 +507,7 @@ def figure7(traces, args, out, path):
     motion = _dance(args)
     clothing = "tight" if motion in TIGHT else "loose"
     m = model.load(model_stem(out, motion, args.clips[motion], clothing, args.train_frames,
-                              args.train_seed).with_suffix(".npz"))
+                              args.train_seed, args.dynamics_order).with_suffix(".npz"))
     X = np.asarray(m.train_latent)
     c = args.cameras[0]
     subjects = list(range(args.first_subject, args.first_subject + min(args.subjects, 2)))

@@ -86,18 +86,21 @@ def train(
     out: Path = typer.Option(Path("model.npz"), help="output model file"),
     latent_dim: int = typer.Option(6, min=1, help="dimension d of the GPDM latent space"),
     gpdm_steps: int = typer.Option(200, min=1, help="optimiser budget of the GPDM fit"),
-    dynamics_order: int = typer.Option(1, min=1, max=2, help="the GPDM's dynamics on the last "
-                                                             "1 (the paper's) or 2 latent "
-                                                             "points"),
+    dynamics_order: str = typer.Option("auto", help="the GPDM's dynamics on the last 1 (the "
+                                                    "paper's) or 2 latent points, or auto: "
+                                                    "the better fit of the two"),
 ) -> None:
     """Learn a motion model (GPDM, RVMs, pose PCA) from a training sequence."""
     from jaxvh import model
     from jaxvh import synth as studio
 
+    order = int(dynamics_order) if dynamics_order in ("1", "2") else dynamics_order
+    if order not in model.DYNAMICS_ORDERS:
+        raise typer.BadParameter("must be 1, 2 or auto", param_hint="--dynamics-order")
     seq = studio.load(sequence)
     m, summary = model.train(seq, model.TrainConfig(latent_dim=latent_dim,
                                                     gpdm_steps=gpdm_steps,
-                                                    dynamics_order=dynamics_order))
+                                                    dynamics_order=order))
     model.save(m, out)
     rv = summary["relevance_vectors"]
     typer.echo(f"{summary['frames']} frames -> latent dimension {summary['latent_dim']} "

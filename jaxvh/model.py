@@ -42,6 +42,9 @@ FORMAT = "jaxvh-model"
 VERSION = 2        # 2: GP posteriors no longer store their Cholesky factor
 
 
+DYNAMICS_ORDERS = (1, 2, "auto")
+
+
 class TrainConfig(NamedTuple):
     """latent_dim: d of the GPDM (and of M2's descriptor PCA); gpdm_steps: optimiser
     budget; balanced: B-GPDM weighting; pose_cumulative: variance kept by the pose
@@ -51,9 +54,11 @@ class TrainConfig(NamedTuple):
     names the maps that used all of them; on the studio f^-1 and the direct map do,
     and no cap, 136-210 relevance vectors, changed no validation error measurably);
     dynamics_order: the GPDM's dynamics on the last 1 (the paper's (7)) or 2 latent
-    points (see the README's Table 1 notes: a clip played forwards and backwards
-    visits each pose in both directions, which first-order dynamics cannot tell
-    apart)."""
+    points, or "auto": fit both and keep the one of lower negative log posterior (two
+    proper densities of the same latent points and descriptors, with the same
+    hyperparameters); a motion that passes its poses in both directions, as a clip
+    played forwards and backwards does, needs order 2 (see the README's Table 1 notes).
+    A trained Model's config names the order kept."""
 
     latent_dim: int = 6
     gpdm_steps: int = 200
@@ -61,7 +66,7 @@ class TrainConfig(NamedTuple):
     pose_cumulative: float = 0.995
     rvm_capacity: int = 128
     descriptor: DescriptorConfig = DescriptorConfig()
-    dynamics_order: int = 1   # last: files written before it decode with the default
+    dynamics_order: int | str = "auto"   # last: files written before it lack it (`load`)
 
 
 class Model(eqx.Module):
@@ -153,6 +158,9 @@ def train(sequence, config: TrainConfig = TrainConfig(), *, progress: bool = Tru
     descriptors: (T, D) precomputed training descriptors (else computed from the
     sequence's refined volumes).
     """
+    if config.dynamics_order not in DYNAMICS_ORDERS:
+        raise ValueError(f"dynamics_order must be one of {DYNAMICS_ORDERS}, got "
+                         f"{config.dynamics_order!r}")
     start = time.perf_counter()
     V = (training_descriptors(sequence, config.descriptor, progress) if descriptors is None
          else np.asarray(descriptors, np.float64))
@@ -160,9 +168,13 @@ def train(sequence, config: TrainConfig = TrainConfig(), *, progress: bool = Tru
     if V.shape[0] != angles.shape[0]:
         raise ValueError(f"{V.shape[0]} descriptors for {angles.shape[0]} pose frames")
     with jax.enable_x64(True):
-        model_gpdm, gpdm_info = gpdm.fit(V, config.latent_dim, order=config.dynamics_order,
-                                         balanced=config.balanced,
-                                         max_steps=config.gpdm_steps, progress=progress)
+        orders = (1, 2) if config.dynamics_order == "auto" else (config.dynamics_order,)
+        gpdm_fits = {order: gpdm.fit(V, config.latent_dim, order=order,
+                                     balanced=config.balanced, max_steps=config.gpdm_steps,
+                                     progress=progress)
+                     for order in orders}
+        order = min(orders, key=lambda o: gpdm_fits[o][1].objective)
+        model_gpdm, gpdm_info = gpdm_fits[order]
         X = np.asarray(model_gpdm.X, np.float64)
         pose_space = pca.fit(angles, config.pose_cumulative)
         Z = np.asarray(jax.vmap(lambda a: pca.transform(pose_space, a))(jnp.asarray(angles)))
@@ -184,12 +196,13 @@ def train(sequence, config: TrainConfig = TrainConfig(), *, progress: bool = Tru
         train_descriptors=jnp.asarray(V, jnp.float32),
         train_joint_angles=jnp.asarray(angles, jnp.float32),
         body_height=float(sequence.subject.height),
-        joint_names=tuple(sequence.joint_names), config=config,
+        joint_names=tuple(sequence.joint_names), config=config._replace(dynamics_order=order),
         provenance=json.dumps(dict(getattr(sequence, "provenance", {}), jaxvh=jaxvh.__version__)),
     )
     summary = {
         "frames": int(V.shape[0]), "descriptor_dim": int(V.shape[1]),
-        "latent_dim": int(config.latent_dim), "dynamics_order": int(config.dynamics_order),
+        "latent_dim": int(config.latent_dim), "dynamics_order": order,
+        "gpdm_objectives": {str(o): float(f[1].objective) for o, f in gpdm_fits.items()},
         "pose_dim": int(pose_space.components.shape[0]),
         "gpdm_objective": float(gpdm_info.objective), "gpdm_steps": int(gpdm_info.steps),
         "relevance_vectors": {k: int(v[0].n_relevance) for k, v in fits.items()},
@@ -288,4 +301,6 @@ def load(path) -> Model:
         raise ValueError(f"{path} is a corrupt or incompatible jaxvh model file: {err}") from None
     if not isinstance(model, Model):
         raise ValueError(f"{path} does not hold a jaxvh Model")  # noqa: TRY004 (a bad file)
-    return model
+    # the order its GPDM was fitted with (files written before dynamics_order lack it)
+    return dataclasses.replace(model, config=model.config._replace(
+        dynamics_order=model.gpdm.order))

@@ -24,9 +24,11 @@ def rng():
 
 @pytest.fixture(scope="session")
 def trained():
-    """A small walking model (60 frames in a skirt): (sequence, Model, summary)."""
+    """A small walking model (60 frames in a skirt, the paper's first-order dynamics):
+    (sequence, Model, summary)."""
     seq = synth.generate("walk", "loose", 8, 60, subject=0, seed=0, progress=False)
-    m, summary = model.train(seq, model.TrainConfig(gpdm_steps=60), progress=False)
+    m, summary = model.train(seq, model.TrainConfig(gpdm_steps=60, dynamics_order=1),
+                             progress=False)
     return seq, m, summary
 
 

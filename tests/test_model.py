@@ -94,6 +94,23 @@ def test_a_file_written_before_the_dynamics_order_reads_as_order_1(trained, tmp_
     assert back.config.dynamics_order == 1 and back.gpdm.order == 1
 
 
+def test_auto_keeps_the_dynamics_order_of_the_lower_objective(trained):
+    """dynamics_order="auto" fits both orders and keeps the lower negative log
+    posterior: its objectives are those of gpdm.fit run on its own with each order."""
+    seq, m1, _ = trained
+    V = np.asarray(m1.train_descriptors, np.float64)
+    m, summary = model.train(seq, model.TrainConfig(gpdm_steps=30), progress=False,
+                             descriptors=V)
+    alone = {o: gpdm.fit(V, 6, order=o, max_steps=30, progress=False)[1].objective
+             for o in (1, 2)}
+    assert summary["gpdm_objectives"] == pytest.approx({str(o): f for o, f in alone.items()},
+                                                       rel=1e-9)
+    best = min(alone, key=alone.get)
+    assert summary["dynamics_order"] == best == m.gpdm.order == m.config.dynamics_order
+    with pytest.raises(ValueError, match="dynamics_order must be one of"):
+        model.train(seq, model.TrainConfig(dynamics_order=3), descriptors=V)
+
+
 def test_foreign_corrupt_newer_and_older_model_files_are_rejected(trained, tmp_path):
     _, m, _ = trained
     (tmp_path / "text.npz").write_text("hello")
