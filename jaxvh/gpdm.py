@@ -17,10 +17,11 @@ lam = 1, or D/d for the balanced GPDM). beta = (inverse squared width, inverse
 noise variance) of K_V and alpha = (RBF variance, inverse squared width, linear
 variance, inverse noise variance) of K_X carry the 1/theta priors, applied to
 theta itself (the MAP objective of Wang et al.; with the log parametrisation used
-for optimisation the priors are a penalty, not a density). Several training sequences are fitted at
-once: dynamics pairs (x_{t-1}, x_t) (of order 2, triples) stay within a sequence and
-each sequence's first point (first two) gets an N(0, I) prior. V is centred by its mean mu_v; the dynamics have
-zero prior mean (mu_x = 0; K_X's linear term carries the drift).
+for optimisation the priors are a penalty, not a density). Several training sequences
+are fitted at once: dynamics pairs (x_{t-1}, x_t) (of order 2, triples) stay within a
+sequence and each sequence's first point (first two) gets an N(0, I) prior. V is
+centred by its mean mu_v; the dynamics have zero prior mean (mu_x = 0; K_X's linear
+term carries the drift).
 
 Fitting runs in float64 inside `jax.enable_x64` (the global flag is left alone); the
 fitted `GPDM` is returned in the caller's default float dtype (float32 unless x64
@@ -321,9 +322,8 @@ def _solver(name: str, rtol: float, atol: float, progress: bool):
 
 
 def fit(V, d: int = 6, *, order: int = 1, balanced: bool = False, max_steps: int = 200,
-        solver: str = "lbfgs",
-        rtol: float = 1e-8, atol: float = 1e-8, jitter: float = gp.DEFAULT_JITTER,
-        progress: bool = True) -> tuple[GPDM, FitInfo]:
+        solver: str = "lbfgs", rtol: float = 1e-8, atol: float = 1e-8,
+        jitter: float = gp.DEFAULT_JITTER, progress: bool = True) -> tuple[GPDM, FitInfo]:
     """Fit a GPDM to V, an (N, D) array or a list of (N_k, D) sequences; latent dim d,
     dynamics of `order` 1 (the paper's (7)) or 2 (on the last two points).
 
