@@ -75,13 +75,12 @@ def parse_args(argv):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lag", type=int, default=1,
                     help="bins in height and azimuth over which residuals may correlate")
-    ap.add_argument("--dynamics-order", default="auto", choices=("1", "2", "auto"),
+    ap.add_argument("--dynamics-order", default="auto", type=model.dynamics_order,
                     help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
                          "or auto (default): the better fit of the two")
     ap.add_argument("--out", type=Path, default=Path("latent_calibration"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
-    a.dynamics_order = a.dynamics_order if a.dynamics_order == "auto" else int(a.dynamics_order)
     a.clips = table1.clip_pairs(ap, a.clips)
     a.cameras = [int(c) for c in a.cameras.split(",") if c]
     if (not a.cameras or any(c < 1 for c in a.cameras) or a.subjects < 1

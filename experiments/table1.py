@@ -107,14 +107,13 @@ def parse_args(argv):
                          "variance (default), or the paper's fixed nu")
     ap.add_argument("--params", default="",
                     help="tracker hyperparameter overrides, e.g. process_noise=0.2,nu=0.07")
-    ap.add_argument("--dynamics-order", default="auto", choices=("1", "2", "auto"),
+    ap.add_argument("--dynamics-order", default="auto", type=model.dynamics_order,
                     help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
                          "or auto (default): the better fit of the two")
     ap.add_argument("--diagnose-every", type=int, default=10,
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
-    a.dynamics_order = a.dynamics_order if a.dynamics_order == "auto" else int(a.dynamics_order)
     a.clips = dict(clip_pairs(ap, a.clips))
     a.methods = [m for m in a.methods.split(",") if m]
     a.cameras = [int(c) for c in a.cameras.split(",") if c]

@@ -94,9 +94,10 @@ def train(
     from jaxvh import model
     from jaxvh import synth as studio
 
-    order = int(dynamics_order) if dynamics_order in ("1", "2") else dynamics_order
-    if order not in model.DYNAMICS_ORDERS:
-        raise typer.BadParameter("must be 1, 2 or auto", param_hint="--dynamics-order")
+    try:
+        order = model.dynamics_order(dynamics_order)
+    except ValueError as err:
+        raise typer.BadParameter(str(err), param_hint="--dynamics-order") from None
     seq = studio.load(sequence)
     m, summary = model.train(seq, model.TrainConfig(latent_dim=latent_dim,
                                                     gpdm_steps=gpdm_steps,

@@ -45,6 +45,15 @@ VERSION = 2        # 2: GP posteriors no longer store their Cholesky factor
 DYNAMICS_ORDERS = (1, 2, "auto")
 
 
+def dynamics_order(text: str) -> int | str:
+    """A dynamics order as typed on a command line ("1", "2" or "auto") -> 1, 2 or
+    "auto"; ValueError for anything else."""
+    for order in DYNAMICS_ORDERS:
+        if text == str(order):
+            return order
+    raise ValueError(f"the dynamics order must be 1, 2 or auto, got {text!r}")
+
+
 class TrainConfig(NamedTuple):
     """latent_dim: d of the GPDM (and of M2's descriptor PCA); gpdm_steps: optimiser
     budget; balanced: B-GPDM weighting; pose_cumulative: variance kept by the pose

@@ -19,6 +19,8 @@ def test_the_training_and_filter_seeds_follow_seed_unless_set():
     assert (a.seed, a.train_seed, a.filter_seed) == (3, 3, 3)
     a = table1.parse_args(["--seed", "3", "--train-seed", "5", "--filter-seed", "7"])
     assert (a.seed, a.train_seed, a.filter_seed) == (3, 5, 7)
+    assert a.dynamics_order == "auto"
+    assert table1.parse_args(["--dynamics-order", "2"]).dynamics_order == 2
 
 
 @pytest.mark.parametrize("clips, message", [("dance=moonwalk", "unknown motion 'moonwalk'"),
