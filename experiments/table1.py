@@ -24,7 +24,8 @@ or visual hull), with the distance of f^-1 of those descriptors to the nearest
 training latent point (the mapping's reach off the training set).
 
 Writes OUT/table1.json (rms_deg[motion][cameras][method], geodesic_deg, heading
-errors, per-subject values, diagnostics, timings, config), OUT/table1.md (ours
+errors, per-subject values, M5's paired margin to the runner-up per cell, diagnostics,
+timings, config), OUT/table1.md (ours
 beside the paper's), OUT/fig6_dance_errors.png and OUT/fig7_latent_tracks.png.
 """
 
@@ -383,6 +384,7 @@ def run(args) -> dict:
         if diags:
             result["diagnostics"][motion] = _mean_tree(diags)
     result["ordering"] = ordering(result["rms_deg"])
+    result["margins"] = margins(result["per_subject"])
     result["timings"]["total_s"] = round(time.perf_counter() - start_all, 1)
     (out / "table1.json").write_text(json.dumps(result, indent=1))
     (out / "table1.md").write_text(markdown(result))
@@ -403,6 +405,27 @@ def ordering(rms: dict) -> dict:
                 if a in row and b in row:
                     checks[f"{a}<{b}"] = bool(row[a] < row[b])
             out[f"{motion}/{c}"] = checks
+    return out
+
+
+def margins(per_subject: dict) -> dict:
+    """Per cell, M5 against the runner-up (the other method of lowest mean error),
+    paired over the test subjects: the runner-up's error minus M5's, its mean and
+    standard error (degrees; positive: M5 lower), and how many subjects M5 beats it on.
+    A cell whose mean lies within two standard errors of 0 is not decided by its
+    subjects. Empty where M5 or a second method was not run."""
+    out = {}
+    for motion, byc in per_subject.items():
+        for c, rows in byc.items():
+            if "M5" not in rows or len(rows) < 2:
+                continue
+            err = {meth: np.array([r["rms_deg"] for r in rs]) for meth, rs in rows.items()}
+            runner_up = min((m for m in err if m != "M5"), key=lambda m: err[m].mean())
+            diff = err[runner_up] - err["M5"]
+            se = float(diff.std(ddof=1) / np.sqrt(diff.size)) if diff.size > 1 else float("nan")
+            out[f"{motion}/{c}"] = {"runner_up": runner_up, "mean_deg": float(diff.mean()),
+                                    "se_deg": se, "m5_lower_subjects": int((diff > 0).sum()),
+                                    "subjects": int(diff.size)}
     return out
 
 
@@ -448,6 +471,13 @@ def markdown(result: dict) -> str:
     for cell, checks in result["ordering"].items():
         lines.append(f"- {cell}: " + ", ".join(f"{k} {'yes' if v else 'NO'}"
                                               for k, v in checks.items()))
+    if result.get("margins"):
+        lines += ["", "## M5 against the runner-up, paired over the test subjects", "",
+                  "| cell | runner-up | its error - M5's, mean +- s.e. (deg) | M5 lower on |",
+                  "|---|---|---|---|"]
+        lines += [f"| {cell} | {m['runner_up']} | {m['mean_deg']:+.2f} +- {m['se_deg']:.2f} | "
+                  f"{m['m5_lower_subjects']} of {m['subjects']} subjects |"
+                  for cell, m in result["margins"].items()]
     overflow = {f"{mo}/{c}": sum(r["overflow"] for r in byc[cfg["methods"][0]])
                 for mo, per in result["per_subject"].items() for c, byc in per.items()}
     lines += ["", "Frames whose carving lists overflowed (incomplete hulls): "

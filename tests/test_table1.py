@@ -57,3 +57,18 @@ def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
     with pytest.raises(_Rendered):
         table1.run(args)
     assert calls == [("walk", 1, 3, args.frames)]
+
+
+def test_the_margin_pairs_m5_with_the_runner_up_subject_by_subject():
+    rows = lambda *errs: [{"rms_deg": e} for e in errs]
+    per_subject = {"dance": {"8": {"M3": rows(5.0, 5.0, 5.0), "M4": rows(2.0, 3.0, 4.0),
+                                   "M5": rows(1.5, 3.2, 3.0)},
+                             "4": {"M4": rows(2.0, 3.0, 4.0)}}}
+    margin = table1.margins(per_subject)
+    # M4 (mean 3.0) is the runner-up; the differences 0.5, -0.2, 1.0 have mean 0.4333
+    # and sample standard deviation sqrt(0.72667 / 2) = 0.60277, s.e. 0.60277 / sqrt(3).
+    assert set(margin) == {"dance/8"}
+    m = margin["dance/8"]
+    assert (m["runner_up"], m["m5_lower_subjects"], m["subjects"]) == ("M4", 2, 3)
+    assert m["mean_deg"] == pytest.approx(0.43333, abs=1e-4)
+    assert m["se_deg"] == pytest.approx(0.34801, abs=1e-4)
