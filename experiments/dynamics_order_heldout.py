@@ -28,9 +28,8 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from jaxvh import gp, model, pca, rvm
+from jaxvh import evaluate, gp, model, tracker
 
 
 def loo_means(post: gp.GPPosterior, Y: jax.Array) -> jax.Array:
@@ -56,12 +55,10 @@ def heldout(m: model.Model) -> dict:
     x_hat = loo_means(g.dyn, g.X[t_next])
     V = jnp.asarray(m.train_descriptors, jnp.float64)
     v_hat = jax.vmap(lambda x, t: mean_without(g.obs, x, t))(x_hat, t_next)
-    pose = jax.vmap(lambda x: pca.inverse(m.pose_pca, rvm.predict(m.pose_map, x)[0]))(
-        x_hat.astype(jnp.float32))
-    angles = np.asarray(m.train_joint_angles)[order:]
+    pose = jax.vmap(lambda x: tracker.pose_from_latent(m, x))(x_hat.astype(jnp.float32))
     return {"descriptor_error": float(jnp.mean(jnp.sum((v_hat - V[t_next]) ** 2, 1))),
             "no_motion_error": float(jnp.mean(jnp.sum((V[t_next - 1] - V[t_next]) ** 2, 1))),
-            "pose_rms_deg": float(np.sqrt(np.mean((np.asarray(pose) - angles) ** 2)))}
+            "pose_rms_deg": evaluate.rms_deg(pose, m.train_joint_angles[order:])}
 
 
 def main(argv=None) -> dict:

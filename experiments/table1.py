@@ -25,8 +25,8 @@ training latent point (the mapping's reach off the training set).
 
 Writes OUT/table1.json (rms_deg[motion][cameras][method], geodesic_deg, heading
 errors, per-subject values, M5's paired margin to the runner-up per cell, diagnostics,
-timings, config), OUT/table1.md (ours
-beside the paper's), OUT/fig6_dance_errors.png and OUT/fig7_latent_tracks.png.
+timings, config), OUT/table1.md (ours beside the paper's), OUT/fig6_dance_errors.png
+and OUT/fig7_latent_tracks.png.
 """
 
 from __future__ import annotations
