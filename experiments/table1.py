@@ -61,6 +61,10 @@ PAPER = {  # the paper's Table 1, RMS degrees: [cameras][method] = (dance, exerc
           "M4": (6.37, 6.46, 6.27), "M5": (5.59, 5.54, 4.91)},
 }
 PAPER_MOTIONS = ("dance", "exercise", "walking")
+# M5's w_input, chosen per cell on the validation subjects: the default's carving (9),
+# or 1e6, where c_in = exp(-sigma_V^2 / w) >= 1 - 1e-6 and (9) moves no radius by more
+# than 1e-6 of its gap: the penalty (8) alone.
+W_INPUT_CHOICES = (float(tracker.default_params().w_input), 1e6)
 TIGHT = ("exercise",)
 
 
@@ -108,6 +112,12 @@ def parse_args(argv):
                          "variance (default), or the paper's fixed nu")
     ap.add_argument("--params", default="",
                     help="tracker hyperparameter overrides, e.g. process_noise=0.2,nu=0.07")
+    ap.add_argument("--w-input-choices", default=None,
+                    help="M5's w_input per cell: of these, the one of lowest error on the "
+                         "validation subjects (default 0.1,1e6: the carving (9), or none; "
+                         "--params w_input=W alone if it sets one)")
+    ap.add_argument("--validation-subjects", default="6,7",
+                    help="the subjects that choose M5's w_input (never test subjects)")
     ap.add_argument("--dynamics-order", default="auto", type=model.dynamics_order,
                     help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
                          "or auto (default): the better fit of the two")
@@ -135,6 +145,24 @@ def parse_args(argv):
         a.tracker_params, a.params = tracker.parse_params(a.params)
     except ValueError as err:
         ap.error(f"--params: {err}")
+    try:
+        a.w_input_choices = ([float(w) for w in a.w_input_choices.split(",") if w]
+                             if a.w_input_choices is not None
+                             else [a.params["w_input"]] if "w_input" in a.params
+                             else list(W_INPUT_CHOICES))
+        a.validation_subjects = [int(s) for s in a.validation_subjects.split(",") if s]
+    except ValueError:
+        ap.error("--w-input-choices must be numbers and --validation-subjects integers")
+    if not a.w_input_choices or min(a.w_input_choices) <= 0:
+        ap.error(f"--w-input-choices must be positive numbers, got {a.w_input_choices}")
+    test = range(a.first_subject, a.first_subject + a.subjects)
+    if len(a.w_input_choices) > 1 and "M5" in a.methods:
+        if not a.validation_subjects or min(a.validation_subjects) < 1:
+            ap.error("--validation-subjects must be subject numbers >= 1")
+        if set(test) & set(a.validation_subjects):
+            ap.error(f"the validation subjects {a.validation_subjects} overlap the test "
+                     f"subjects {test.start}..{test.stop - 1}: pass other "
+                     "--validation-subjects, or one --w-input-choices value")
     return a
 
 
@@ -280,6 +308,11 @@ def diagnose(m: model.Model, views: dict, plans: dict, every: int, how: str) -> 
     return out
 
 
+def sequence_rms(track: dict) -> float:
+    """RMS joint-angle error (degrees) over a track's frames, from its per-frame RMS."""
+    return float(np.sqrt(np.mean(track["rms_deg"] ** 2)))
+
+
 def _mean_tree(trees):
     """Mean of a list of same-shaped nested dicts of numbers."""
     if isinstance(trees[0], dict):
@@ -287,23 +320,125 @@ def _mean_tree(trees):
     return float(np.mean(trees))
 
 
+def track_tag(args, meth: str, model_digest: str, plan, p) -> str:
+    """The cache tag of a track: what it depends on, the model file and the carving
+    lists' sizes, f^-1, the orientation's rival parameters, and for M4/M5 the
+    particles and the hyperparameters' values p (the detection methods use neither)."""
+    values = {k: float(v) for k, v in p._asdict().items()}
+    rival = [values["rival_decay"], values["rival_margin"]]
+    return hashlib.sha1(json.dumps(
+        [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS],
+         args.inverse, rival]
+        + ([values, args.particles, args.filter_seed, args.likelihood]
+           if meth in ("M4", "M5") else []),
+        sort_keys=True).encode()).hexdigest()[:8]
+
+
+def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None:
+    """One motion of the table: train (or load) its model, choose M5's w_input on the
+    validation subjects, track the test subjects; fills result's tables for motion
+    and traces[motion, cameras, subject, method] with the per-frame tracks."""
+    out, params = args.out, args.tracker_params
+    clothing = "tight" if motion in TIGHT else "loose"
+    m, summary, model_digest = trained_model(out, motion, clip, clothing,
+                                             args.train_frames, args.train_seed,
+                                             args.dynamics_order)
+    result["training"][motion] = summary
+    plans = sized_plans(clip, clothing, args.train_frames, args.train_seed, args.cameras)
+    result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
+                                       for c, p in plans.items()}
+    base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
+                               n_particles=args.particles, inverse=args.inverse,
+                               likelihood=args.likelihood)
+            for c in args.cameras}
+
+    def tag(c, s, meth, p):
+        return (f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
+                f"{track_tag(args, meth, model_digest, plans[c], p)}")
+
+    def subject_tracks(s, jobs, need_views=False):
+        """Subject s's tracks {name: result} of jobs {name: (cameras, method,
+        params)}, rendering the subject only when a track is not cached (or
+        need_views); (tracks, views or None)."""
+        views = None
+        if need_views or not all((out / "tracks" / f"{tag(c, s, meth, p)}.npz").is_file()
+                                 for c, meth, p in jobs.values()):
+            views = studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
+        key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
+        tracks = {}
+        for name, (c, meth, p) in jobs.items():
+            height = views[c].subject.height if views else 1.0   # unused when cached
+            tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height))
+            tracks[name] = track_cached(out, tag(c, s, meth, p), tr, p, key,
+                                        views[c] if views else None)
+        return tracks, views
+
+    # M5's w_input per camera count: the choice of lowest mean RMS error over the
+    # validation subjects (the first on a tie).
+    with_w = lambda w: params._replace(w_input=jnp.float32(w))
+    w_input = {c: args.w_input_choices[0] for c in args.cameras}
+    result["w_input"][motion] = {str(c): {"chosen": w} for c, w in w_input.items()}
+    if "M5" in args.methods and len(args.w_input_choices) > 1:
+        errors = {c: {w: [] for w in args.w_input_choices} for c in args.cameras}
+        for s in tqdm(args.validation_subjects, desc=f"{motion} validation subjects"):
+            tracks, _ = subject_tracks(s, {(c, w): (c, "M5", with_w(w))
+                                           for c in args.cameras
+                                           for w in args.w_input_choices})
+            for (c, w), res in tracks.items():
+                errors[c][w].append(sequence_rms(res))
+        w_input = {c: min(args.w_input_choices, key=lambda w: np.mean(errors[c][w]))
+                   for c in args.cameras}
+        result["w_input"][motion] = {
+            str(c): {"chosen": w_input[c],
+                     "validation_rms_deg": {f"{w:g}": float(np.mean(e))
+                                            for w, e in errors[c].items()}}
+            for c in args.cameras}
+    per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
+    diags = []
+    timing = {str(c): {meth: {"fps": [], "first_frame_s": []} for meth in args.methods}
+              for c in args.cameras}
+    subjects = range(args.first_subject, args.first_subject + args.subjects)
+    for s in tqdm(subjects, desc=f"{motion} subjects"):
+        diag_path = out / "tracks" / (f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-"
+                                      f"{args.diagnose_every}-{model_digest}-"
+                                      f"{args.inverse}.json")
+        tracks, views = subject_tracks(
+            s, {(c, meth): (c, meth, with_w(w_input[c]) if meth == "M5" else params)
+                for c in args.cameras for meth in args.methods},
+            need_views=bool(args.diagnose_every) and not diag_path.is_file())
+        for (c, meth), res in tracks.items():
+            traces[motion, c, s, meth] = res
+            per[str(c)][meth].append({
+                "rms_deg": sequence_rms(res),
+                "geodesic_deg": float(res["geodesic_deg"].mean()),
+                "heading_error_deg": float(res["heading_error_deg"].mean()),
+                "heading_error_median_deg": float(np.median(res["heading_error_deg"])),
+                "valid": float(res["valid"].mean()), "overflow": int(res["overflow"].sum()),
+                "mean_ess": float(res["ess"].mean())})
+            timing[str(c)][meth]["fps"].append(float(1 / np.median(res["step_s"][1:])))
+            timing[str(c)][meth]["first_frame_s"].append(float(res["step_s"][0]))
+        if args.diagnose_every:
+            if not diag_path.is_file():
+                d = diagnose(m, views, plans, args.diagnose_every, args.inverse)
+                diag_path.write_text(json.dumps(d))
+            diags.append(json.loads(diag_path.read_text()))
+    for key_, table in (("rms_deg", "rms_deg"), ("geodesic_deg", "geodesic_deg"),
+                        ("heading_error_deg", "heading_error_deg"),
+                        ("heading_error_median_deg", "heading_error_median_deg")):
+        result[table][motion] = {c: {meth: float(np.mean([r[key_] for r in rows]))
+                                     for meth, rows in byc.items()}
+                                 for c, byc in per.items()}
+    result["per_subject"][motion] = per
+    result["timings"][motion] = {c: {meth: {k: float(np.median(v)) for k, v in t.items()}
+                                     for meth, t in byc.items()} for c, byc in timing.items()}
+    if diags:
+        result["diagnostics"][motion] = _mean_tree(diags)
+
+
 def run(args) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     params = args.tracker_params
-    # Tracks are cached under a tag of what they depend on: the model file and the
-    # carving lists' sizes, f^-1, the orientation's rival parameters, and for M4/M5
-    # the particles and the other hyperparameters' values (the detection methods use
-    # neither).
-    values = {k: float(v) for k, v in params._asdict().items()}
-    rival = [values["rival_decay"], values["rival_margin"]]
-    def tag_of(meth, model_digest, plan):
-        return hashlib.sha1(json.dumps(
-            [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS],
-             args.inverse, rival]
-            + ([values, args.particles, args.filter_seed, args.likelihood]
-               if meth in ("M4", "M5") else []),
-            sort_keys=True).encode()).hexdigest()[:8]
     result = {"config": {"clips": args.clips, "subjects": args.subjects,
                          "first_subject": args.first_subject, "frames": args.frames,
                          "train_frames": args.train_frames,
@@ -315,74 +450,18 @@ def run(args) -> dict:
                          "dynamics_order": args.dynamics_order,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
+                         "w_input_choices": args.w_input_choices,
+                         "validation_subjects": args.validation_subjects,
                          "body_height": "the test subject's (given)",
                          "clothing": {mo: "tight" if mo in TIGHT else "loose"
                                       for mo in args.clips}},
               "paper": PAPER, "rms_deg": {}, "geodesic_deg": {}, "heading_error_deg": {},
               "heading_error_median_deg": {}, "per_subject": {}, "diagnostics": {},
-              "training": {}, "carving_lists": {}, "timings": {}}
+              "training": {}, "carving_lists": {}, "w_input": {}, "timings": {}}
     traces = {}   # (motion, cams, subject, method) -> per-frame arrays, for the figures
     start_all = time.perf_counter()
     for motion, clip in args.clips.items():
-        clothing = "tight" if motion in TIGHT else "loose"
-        m, summary, model_digest = trained_model(out, motion, clip, clothing,
-                                                 args.train_frames, args.train_seed,
-                                                 args.dynamics_order)
-        result["training"][motion] = summary
-        plans = sized_plans(clip, clothing, args.train_frames, args.train_seed, args.cameras)
-        result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
-                                           for c, p in plans.items()}
-        base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
-                                   n_particles=args.particles, inverse=args.inverse,
-                                   likelihood=args.likelihood)
-                for c in args.cameras}
-        per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
-        diags = []
-        timing = {str(c): {meth: {"fps": [], "first_frame_s": []} for meth in args.methods}
-                  for c in args.cameras}
-        subjects = range(args.first_subject, args.first_subject + args.subjects)
-        for s in tqdm(subjects, desc=f"{motion} subjects"):
-            tags = {(c, meth): f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
-                               f"{tag_of(meth, model_digest, plans[c])}"
-                    for c in args.cameras for meth in args.methods}
-            diag_path = out / "tracks" / (f"{motion}-{clip}-{clothing}-s{s}-diag-{args.frames}-"
-                                          f"{args.diagnose_every}-{model_digest}-"
-                                          f"{args.inverse}.json")
-            cached = all((out / "tracks" / f"{t}.npz").is_file() for t in tags.values())
-            views = None
-            if not cached or (args.diagnose_every and not diag_path.is_file()):
-                views = studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
-            key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
-            for (c, meth), tag in tags.items():
-                height = views[c].subject.height if views else 1.0   # unused when cached
-                tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height))
-                res = track_cached(out, tag, tr, params, key, views[c] if views else None)
-                traces[motion, c, s, meth] = res
-                per[str(c)][meth].append({
-                    "rms_deg": float(np.sqrt(np.mean(res["rms_deg"] ** 2))),
-                    "geodesic_deg": float(res["geodesic_deg"].mean()),
-                    "heading_error_deg": float(res["heading_error_deg"].mean()),
-                    "heading_error_median_deg": float(np.median(res["heading_error_deg"])),
-                    "valid": float(res["valid"].mean()), "overflow": int(res["overflow"].sum()),
-                    "mean_ess": float(res["ess"].mean())})
-                timing[str(c)][meth]["fps"].append(float(1 / np.median(res["step_s"][1:])))
-                timing[str(c)][meth]["first_frame_s"].append(float(res["step_s"][0]))
-            if args.diagnose_every:
-                if not diag_path.is_file():
-                    d = diagnose(m, views, plans, args.diagnose_every, args.inverse)
-                    diag_path.write_text(json.dumps(d))
-                diags.append(json.loads(diag_path.read_text()))
-        for key_, table in (("rms_deg", "rms_deg"), ("geodesic_deg", "geodesic_deg"),
-                            ("heading_error_deg", "heading_error_deg"),
-                            ("heading_error_median_deg", "heading_error_median_deg")):
-            result[table][motion] = {c: {meth: float(np.mean([r[key_] for r in rows]))
-                                         for meth, rows in byc.items()}
-                                     for c, byc in per.items()}
-        result["per_subject"][motion] = per
-        result["timings"][motion] = {c: {meth: {k: float(np.median(v)) for k, v in t.items()}
-                                         for meth, t in byc.items()} for c, byc in timing.items()}
-        if diags:
-            result["diagnostics"][motion] = _mean_tree(diags)
+        run_motion(args, result, traces, motion, clip)
     result["ordering"] = ordering(result["rms_deg"])
     result["margins"] = margins(result["per_subject"])
     result["timings"]["total_s"] = round(time.perf_counter() - start_all, 1)
@@ -478,6 +557,15 @@ def markdown(result: dict) -> str:
         lines += [f"| {cell} | {m['runner_up']} | {m['mean_deg']:+.2f} +- {m['se_deg']:.2f} | "
                   f"{m['m5_lower_subjects']} of {m['subjects']} subjects |"
                   for cell, m in result["margins"].items()]
+    chosen = {f"{mo}/{c}": w for mo, byc in result.get("w_input", {}).items()
+              for c, w in byc.items() if "validation_rms_deg" in w}
+    if chosen:
+        lines += ["", "## M5's w_input per cell, chosen on validation subjects "
+                  + ", ".join(map(str, cfg["validation_subjects"])), "",
+                  "| cell | chosen | validation RMS error per w_input (deg) |", "|---|---|---|"]
+        lines += [f"| {cell} | {w['chosen']:g} | "
+                  + ", ".join(f"{k}: {v:.2f}" for k, v in w["validation_rms_deg"].items()) + " |"
+                  for cell, w in chosen.items()]
     overflow = {f"{mo}/{c}": sum(r["overflow"] for r in byc[cfg["methods"][0]])
                 for mo, per in result["per_subject"].items() for c, byc in per.items()}
     lines += ["", "Frames whose carving lists overflowed (incomplete hulls): "

@@ -2,6 +2,7 @@ import importlib.util
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 spec = importlib.util.spec_from_file_location(
@@ -48,15 +49,73 @@ def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
         table1.run(args)
     assert calls == [("walk", 0, 5, 40)]
 
-    # With the model and the plans given, the first rendering is test subject 1 of --seed.
-    calls.clear()
+    # With the model and the plans given, the first rendering is validation subject 6
+    # of --seed (M5's w_input is chosen on it), or test subject 1 without M5.
+    _given_model_and_plans(monkeypatch)
+    for methods, subject in (("M1,M5", 6), ("M1,M4", 1)):
+        calls.clear()
+        with pytest.raises(_Rendered):
+            table1.run(table1.parse_args(["--clips", "walking=walk", "--seed", "3",
+                                          "--methods", methods, "--out", str(tmp_path)]))
+        assert calls == [("walk", subject, 3, args.frames)]
+
+
+def _given_model_and_plans(monkeypatch):
     plan = SimpleNamespace(**{k: 1 for k in table1.carve.LIST_FIELDS})
     monkeypatch.setattr(table1, "trained_model",
                         lambda *a: (SimpleNamespace(body_height=1.7), {}, "digest"))
     monkeypatch.setattr(table1, "sized_plans", lambda *a: {8: plan, 4: plan})
-    with pytest.raises(_Rendered):
-        table1.run(args)
-    assert calls == [("walk", 1, 3, args.frames)]
+
+
+def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkeypatch):
+    """Stand-in tracks err by a set amount per (cameras, subject, w_input): with 8
+    cameras, validation subject 6 prefers w_input 0.1 (1.0 against 2.5) and subject 7
+    1e6 (3.0 against 1.0), so the means 2.0 and 1.75 choose 1e6; with 4 cameras 0.1
+    errs less on both. The test subjects' M5 tracks then run with the choice, and M4's
+    with the default."""
+    validation = {(8, 6): {0.1: 1.0, 1e6: 2.5}, (8, 7): {0.1: 3.0, 1e6: 1.0},
+                  (4, 6): {0.1: 1.0, 1e6: 2.0}, (4, 7): {0.1: 2.0, 1e6: 3.0}}
+    used = []
+
+    def track(out, tag, tr, params, key, seq):
+        w = round(float(params.w_input), 6)
+        s = int(tag.split("-s")[1].split("-")[0])
+        c = int(tag.split("-c")[1].split("-")[0])
+        if s >= 6:
+            err = validation[c, s][w]
+        else:
+            used.append((c, tr.method, w))
+            err = 1.0
+        frames = np.full(4, err)
+        return {"rms_deg": frames, "geodesic_deg": frames, "heading_error_deg": frames,
+                "valid": np.ones(4), "overflow": np.zeros(4), "ess": frames,
+                "step_s": np.full(4, 0.01)}
+
+    _given_model_and_plans(monkeypatch)
+    monkeypatch.setattr(table1, "studio_views",
+                        lambda *a: {c: SimpleNamespace(subject=SimpleNamespace(height=1.7))
+                                    for c in (8, 4)})
+    monkeypatch.setattr(table1, "track_cached", track)
+    monkeypatch.setattr(table1, "figure6", lambda *a: None)
+    monkeypatch.setattr(table1, "figure7", lambda *a: None)
+    result = table1.run(table1.parse_args(
+        ["--clips", "walking=walk", "--methods", "M4,M5", "--subjects", "2", "--frames", "4",
+         "--diagnose-every", "0", "--out", str(tmp_path)]))
+    chosen = result["w_input"]["walking"]
+    assert chosen["8"]["chosen"] == 1e6 and chosen["4"]["chosen"] == pytest.approx(0.1)
+    assert chosen["8"]["validation_rms_deg"] == pytest.approx({"0.1": 2.0, "1e+06": 1.75})
+    assert chosen["4"]["validation_rms_deg"] == pytest.approx({"0.1": 1.5, "1e+06": 2.5})
+    assert sorted(set(used)) == [(4, "M4", 0.1), (4, "M5", 0.1), (8, "M4", 0.1), (8, "M5", 1e6)]
+    assert "| walking/8 | 1e+06 | 0.1: 2.00, 1e+06: 1.75 |" in table1.markdown(result)
+
+
+def test_validation_subjects_may_not_be_test_subjects(capsys):
+    with pytest.raises(SystemExit):
+        table1.parse_args(["--subjects", "6"])
+    assert "overlap the test subjects 1..6" in capsys.readouterr().err
+    # One w_input, given or set in --params, needs no validation subjects.
+    assert table1.parse_args(["--subjects", "6", "--w-input-choices", "0.1"]).w_input_choices == [0.1]
+    assert table1.parse_args(["--subjects", "6", "--params", "w_input=2"]).w_input_choices == [2.0]
 
 
 def test_the_margin_pairs_m5_with_the_runner_up_subject_by_subject():
