@@ -4,7 +4,8 @@
         [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--train-seed S]
         [--filter-seed S] [--out table1]
         [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
-        [--params process_noise=0.2,...]
+        [--params process_noise=0.2,...] [--w-input-choices 0.1,1e6]
+        [--validation-subjects 6,7]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
@@ -15,7 +16,10 @@ setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`; a count that does not divid
 e.g. `--cameras 6`, is rendered on its own ring) and tracked with every method and
 camera count (tracks cached in OUT/tracks/, so an interrupted run resumes; delete them
 to recompute). Errors are means over the
-subjects of each sequence's RMS (and geodesic) error.
+subjects of each sequence's RMS (and geodesic) error. Before the test subjects, M5
+tracks the validation subjects (6 and 7) with each of `--w-input-choices` (0.1 carves
+as (9), 1e6 leaves the penalty (8) alone), and per camera count the value of lowest
+mean error tracks the test subjects.
 
 Diagnostics, every `--diagnose-every`-th frame of each test sequence, to explain the
 ordering: the phantom volume ratio (visual hull voxels / refined voxels), and the
