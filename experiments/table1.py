@@ -381,7 +381,7 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
     # validation subjects (the first on a tie).
     with_w = lambda w: params._replace(w_input=jnp.float32(w))
     w_input = {c: args.w_input_choices[0] for c in args.cameras}
-    result["w_input"][motion] = {str(c): {"chosen": w} for c, w in w_input.items()}
+    errors = {c: {} for c in args.cameras}
     if "M5" in args.methods and len(args.w_input_choices) > 1:
         errors = {c: {w: [] for w in args.w_input_choices} for c in args.cameras}
         for s in tqdm(args.validation_subjects, desc=f"{motion} validation subjects"):
@@ -392,11 +392,10 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                 errors[c][w].append(sequence_rms(res))
         w_input = {c: min(args.w_input_choices, key=lambda w: np.mean(errors[c][w]))
                    for c in args.cameras}
-        result["w_input"][motion] = {
-            str(c): {"chosen": w_input[c],
-                     "validation_rms_deg": {f"{w:g}": float(np.mean(e))
-                                            for w, e in errors[c].items()}}
-            for c in args.cameras}
+    result["w_input"][motion] = {
+        str(c): {"chosen": w_input[c],
+                 "validation_rms_deg": {f"{w:g}": float(np.mean(e)) for w, e in errors[c].items()}}
+        for c in args.cameras}
     per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
     diags = []
     timing = {str(c): {meth: {"fps": [], "first_frame_s": []} for meth in args.methods}
@@ -562,7 +561,7 @@ def markdown(result: dict) -> str:
                   f"{m['m5_lower_subjects']} of {m['subjects']} subjects |"
                   for cell, m in result["margins"].items()]
     chosen = {f"{mo}/{c}": w for mo, byc in result.get("w_input", {}).items()
-              for c, w in byc.items() if "validation_rms_deg" in w}
+              for c, w in byc.items() if w["validation_rms_deg"]}
     if chosen:
         lines += ["", "## M5's w_input per cell, chosen on validation subjects "
                   + ", ".join(map(str, cfg["validation_subjects"])), "",
@@ -610,8 +609,8 @@ def figure6(traces, args, path):
                              squeeze=False)
     for ax, c in zip(axes[:, 0], args.cameras):
         for meth in methods:
-            err = traces[motion, c, args.first_subject, meth]["rms_deg"]
-            ax.plot(err, label=f"{meth} ({np.sqrt(np.mean(err ** 2)):.2f} deg RMS)")
+            track = traces[motion, c, args.first_subject, meth]
+            ax.plot(track["rms_deg"], label=f"{meth} ({sequence_rms(track):.2f} deg RMS)")
         ax.set_xlabel("frame")
         ax.set_ylabel("RMS error, deg")
         ax.set_title(f"{motion} ({args.clips[motion]}), subject {args.first_subject}, "
