@@ -458,6 +458,17 @@ def _log_gaussian(x, mean, spread):
             - d * jnp.log(spread) - 0.5 * d * jnp.log(2 * jnp.pi))
 
 
+def reliability(model: Model, x, w):
+    """c(x) (10) of a latent point x (d,): exp(-sigma^2_V(x) / w), ()."""
+    return jnp.exp(-gpdm.sigma2_V(model.gpdm, x) / w)
+
+
+def particle_descriptors(model: Model, xs, w):
+    """f(x_i) (5), (P, D), and c(x_i) (10) with weight w, (P,), of latent points xs (P, d)."""
+    f = jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(xs)
+    return f, jax.vmap(lambda x: reliability(model, x, w))(xs)
+
+
 def visual_hull_constraint(v, f, c, c_in, penalty_const):
     """The visual hull constraint, (8) and (9), of the hull's descriptor v (D,) against
     the particles' descriptors f (P, D) (each [counts, mean radii], radius half
@@ -474,6 +485,25 @@ def visual_hull_constraint(v, f, c, c_in, penalty_const):
     carved = jnp.where(r_rv < r_vh, r_vh - shrink, r_vh)
     penalty = jnp.sum(jnp.maximum(r_rv - r_vh, 0), axis=1) + penalty_const
     return jnp.concatenate([jnp.broadcast_to(v[:nb], carved.shape), carved], 1), penalty
+
+
+def log_likelihood(model: Model, params: TrackerParams, method: str, v, x_rvm, x_in, nu,
+                   particles):
+    """log of (6) up to a constant, (P,), of particles (P, d) given the hull's descriptor
+    v (D,), the RVM's f^-1 of it x_rvm (d,), f^-1 of it x_in (d,) and the width nu ().
+
+    M4: -|x_in - x_i|^2 / nu + log c(x_i). M5: x_in replaced by f^-1 of each particle's
+    carved descriptor (9) (the RVM's, shifted by what the refinement moved x_in; no
+    shift with inverse="rvm"), and - log P_i (8)."""
+    f, c = particle_descriptors(model, particles, params.w_particle)
+    if method != "M5":
+        return -jnp.sum((x_in - particles) ** 2, 1) / nu + jnp.log(c + 1e-30)
+    v_carved, penalty = visual_hull_constraint(v, f, c, reliability(model, x_in, params.w_input),
+                                               params.penalty_const)
+    x_carved, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
+    x_theta = x_carved + (x_in - x_rvm)
+    return (-jnp.sum((x_theta - particles) ** 2, 1) / nu + jnp.log(c + 1e-30)
+            - jnp.log(penalty))
 
 
 def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in, valid):
@@ -524,14 +554,11 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     V, valid, overflow = _observe(tracker, silhouettes)
     key, k_seed, k_resample, k_noise = jax.random.split(state.key, 4)
 
-    c_of = lambda x, w: jnp.exp(-gpdm.sigma2_V(model.gpdm, x) / w)
-    f_of = lambda xs: jax.vmap(lambda x: gpdm.mu_V(model.gpdm, x))(xs)
-    c_all = lambda xs: jax.vmap(lambda x: c_of(x, params.w_particle))(xs)
     # When lost, the orientation comes from the training descriptors and the particles
     # are re-seeded around f^-1 of that view.
     scores = _training_scores(tracker, V)
     if tracker.method in ("M4", "M5") and tracker.orientation == "particles":
-        f, c = f_of(state.particles), c_all(state.particles)
+        f, c = particle_descriptors(model, state.particles, params.w_particle)
         ncc = jax.vmap(lambda v: jax.vmap(lambda g: _ncc(v, g))(f))(V)
         tracked = ncc @ c / (jnp.sum(c) + 1e-30)
         scores = jnp.where(state.lost, scores, tracked)
@@ -544,18 +571,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     if tracker.method in ("M4", "M5"):
         nu = likelihood_width(tracker, params, v, x_in)
         particles, history, log_ratio = propose(model, params, state, k_seed, x_in, valid)
-        f, c = f_of(particles), c_all(particles)
-        if tracker.method == "M5":
-            v_carved, penalty = visual_hull_constraint(v, f, c, c_of(x_in, params.w_input),
-                                                       params.penalty_const)
-            # f^-1 of each carved descriptor: the RVM's, shifted by what the refinement
-            # moved f^-1 of the hull's own descriptor (no shift with inverse="rvm").
-            x_carved, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
-            x_theta = x_carved + (x_in - x_rvm)
-            loglik = (-jnp.sum((x_theta - particles) ** 2, 1) / nu
-                      + jnp.log(c + 1e-30) - jnp.log(penalty))
-        else:
-            loglik = -jnp.sum((x_in - particles) ** 2, 1) / nu + jnp.log(c + 1e-30)
+        loglik = log_likelihood(model, params, tracker.method, v, x_rvm, x_in, nu, particles)
         log_w = log_ratio + jnp.where(valid, loglik, 0.0)
         log_w = log_w - jax.scipy.special.logsumexp(log_w)
         weights = jnp.exp(log_w)

@@ -345,6 +345,31 @@ def test_visual_hull_constraint_carves_and_penalises_as_equations_8_and_9():
         np.testing.assert_allclose(penalty, [0.05 + 0.1], rtol=1e-6)
 
 
+def test_m5_likelihood_without_carving_is_m4s_less_the_log_penalty(trained):
+    # w_input = 1e6 pins c(f^-1(v)) to 1 - 1e-6: the carving moves nothing, so (6)
+    # of M5 is M4's minus log P_i, with P_i of (8) summed here by numpy over the
+    # radius bins of each particle's f(x_i).
+    _, m, _ = trained
+    rng = np.random.default_rng(3)
+    particles = jnp.asarray(np.asarray(m.train_latent)[::6]
+                            + 0.05 * rng.standard_normal((10, m.latent_dim)), jnp.float32)
+    v = jnp.asarray(m.train_descriptors[7]) * 0.97
+    x_rvm, _ = rvm.predict(m.inverse_map, v)
+    x_in = tracker.inverse(m, v)
+    params = tracker.default_params()._replace(w_input=jnp.float32(1e6))
+    nu = jnp.float32(0.05)
+    m4, m5 = (np.asarray(tracker.log_likelihood(m, params, meth, v, x_rvm, x_in, nu, particles))
+              for meth in ("M4", "M5"))
+    f = np.asarray(jax.vmap(lambda x: gpdm.mu_V(m.gpdm, x))(particles))
+    c = np.exp(-np.asarray(jax.vmap(lambda x: gpdm.sigma2_V(m.gpdm, x))(particles)))
+    nb = v.shape[0] // 2
+    penalty = np.sum(np.maximum(f[:, nb:] - np.asarray(v)[nb:], 0), 1) + 0.1
+    assert np.ptp(penalty) > 0.01                      # the particles differ in (8)
+    distance = np.sum((np.asarray(x_in) - np.asarray(particles)) ** 2, 1)
+    np.testing.assert_allclose(m4, -distance / 0.05 + np.log(c), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(m5, m4 - np.log(penalty), rtol=1e-4, atol=1e-3)
+
+
 def test_refined_inverse_finds_the_training_latents_better_than_the_rvm(trained):
     # Each training descriptor came from its own latent point of the GPDM: the refined
     # f^-1 (the GPDM's observation map inverted) lands well within the trajectory's
