@@ -495,8 +495,10 @@ def log_likelihood(model: Model, params: TrackerParams, method: str, v, x_rvm, x
     M4: -|x_in - x_i|^2 / nu + log c(x_i). M5: x_in replaced by f^-1 of each particle's
     carved descriptor (9) (the RVM's, shifted by what the refinement moved x_in; no
     shift with inverse="rvm"), and - log P_i (8)."""
+    if method not in ("M4", "M5"):
+        raise ValueError(f"only M4 and M5 weigh particles, got method {method!r}")
     f, c = particle_descriptors(model, particles, params.w_particle)
-    if method != "M5":
+    if method == "M4":
         return -jnp.sum((x_in - particles) ** 2, 1) / nu + jnp.log(c + 1e-30)
     v_carved, penalty = visual_hull_constraint(v, f, c, reliability(model, x_in, params.w_input),
                                                params.penalty_const)

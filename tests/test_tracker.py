@@ -368,6 +368,8 @@ def test_m5_likelihood_without_carving_is_m4s_less_the_log_penalty(trained):
     distance = np.sum((np.asarray(x_in) - np.asarray(particles)) ** 2, 1)
     np.testing.assert_allclose(m4, -distance / 0.05 + np.log(c), rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(m5, m4 - np.log(penalty), rtol=1e-4, atol=1e-3)
+    with pytest.raises(ValueError, match="only M4 and M5"):
+        tracker.log_likelihood(m, params, "M3", v, x_rvm, x_in, nu, particles)
 
 
 def test_refined_inverse_finds_the_training_latents_better_than_the_rvm(trained):
