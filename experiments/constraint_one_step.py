@@ -7,9 +7,9 @@ at the TRUE heading (so that orientation errors do not enter), f^-1(v) and the a
 likelihood width nu_t as the tracker computes them, and `--particles` particles drawn
 from N(x*, seed_spread^2 I) around the truth's latent x*: the latent point whose pose
 (pose RVM and PCA) is closest to the true joint angles (optimistix's
-Levenberg-Marquardt from the training latent of closest pose). Each method weights the same particles
-by `tracker.log_likelihood`; the estimate is the weighted mean's pose, as in the
-tracker. Reported: the RMS joint-angle error (degrees) of M4, of M5 (w_input 0.1, the
+Levenberg-Marquardt from the training latent of closest pose). Each method weights
+the same particles by `tracker.log_likelihood`; the estimate is the weighted mean's
+pose, as in the tracker. Reported: the RMS joint-angle error (degrees) of M4, of M5 (w_input 0.1, the
 carving (9) and penalty (8)) and of M5 with the penalty alone (w_input 1e6), over the
 frames, and Spearman's rank correlation, averaged over frames, between each
 likelihood and the particles' own pose errors (negated: higher is better).
@@ -49,12 +49,20 @@ def parse_args(argv):
     ap.add_argument("--cameras", default="8,4")
     ap.add_argument("--particles", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="table1-out")
-    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--out", type=Path, default=Path("table1"),
+                    help="a table1 run's OUT: its models/ are read, or trained there")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     args = ap.parse_args(argv)
     args.clip_pairs = table1.clip_pairs(ap, args.clips)
-    args.subject_list = [int(s) for s in args.subjects.split(",")]
-    args.camera_list = [int(c) for c in args.cameras.split(",")]
+    try:
+        args.subject_list = [int(s) for s in args.subjects.split(",") if s]
+        args.camera_list = [int(c) for c in args.cameras.split(",") if c]
+    except ValueError:
+        ap.error("--subjects and --cameras must be comma-separated integers")
+    if not args.subject_list or min(args.subject_list) < 1:
+        ap.error(f"--subjects must be subject numbers >= 1, got {args.subjects}")
+    if not args.camera_list or min(args.camera_list) < 1:
+        ap.error(f"--cameras must be positive camera counts, got {args.cameras}")
     if args.every < 1 or args.particles < 2:
         ap.error("--every must be >= 1 and --particles >= 2")
     return args
@@ -105,7 +113,7 @@ def _frame(tr: tracker.Tracker, params, v_hull, angles, key, n_particles: int):
 
 def run_clip(args, motion: str, clip: str) -> dict:
     clothing = "tight" if motion in table1.TIGHT else "loose"
-    m, _, _ = table1.trained_model(Path(args.out), motion, clip, clothing, 300, args.seed)
+    m, _, _ = table1.trained_model(args.out, motion, clip, clothing, 300, args.seed)
     plans = table1.sized_plans(clip, clothing, 300, args.seed, args.camera_list)
     params = tracker.default_params()
     key = jax.random.PRNGKey(args.seed)

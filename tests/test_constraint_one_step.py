@@ -36,7 +36,8 @@ def test_m4_estimate_is_the_pose_of_the_softmax_weighted_mean(trained):
 
 
 def test_bad_arguments_are_usage_errors():
-    for argv in (["--every", "0"], ["--particles", "1"], ["--clips", "dance"]):
+    for argv in (["--every", "0"], ["--particles", "1"], ["--clips", "dance"],
+                 ["--subjects", "six"], ["--subjects", "0"], ["--cameras", "0"]):
         with pytest.raises(SystemExit):
             constraint_one_step.parse_args(argv)
 
