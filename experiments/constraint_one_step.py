@@ -9,10 +9,11 @@ from N(x*, seed_spread^2 I) around the truth's latent x*: the latent point whose
 (pose RVM and PCA) is closest to the true joint angles (optimistix's
 Levenberg-Marquardt from the training latent of closest pose). Each method weights
 the same particles by `tracker.log_likelihood`; the estimate is the weighted mean's
-pose, as in the tracker. Reported: the RMS joint-angle error (degrees) of M4, of M5 (w_input 0.1, the
-carving (9) and penalty (8)) and of M5 with the penalty alone (w_input 1e6), over the
-frames, and Spearman's rank correlation, averaged over frames, between each
-likelihood and the particles' own pose errors (negated: higher is better).
+pose, as in the tracker. Reported: the RMS joint-angle error (degrees) of M4, of M5
+(w_input 0.1, the carving (9) and penalty (8)) and of M5 with the penalty alone
+(w_input 1e6), over the frames, and Spearman's rank correlation, averaged over
+frames, between each likelihood and the particles' own pose errors (negated: higher
+is better).
 
     python experiments/constraint_one_step.py --clips dance=dance_b,dance=dance_a --json
 
@@ -68,12 +69,10 @@ def parse_args(argv):
     return args
 
 
-def weighted_estimates(m: model.Model, params, v, nu, particles):
-    """Per variant (VARIANTS order), for the hull's descriptor v (D,), width nu () and
-    particles (P, d): the weighted mean's joint angles (V, J) and the particles'
-    log-likelihoods (V, P)."""
-    x_rvm, _ = rvm.predict(m.inverse_map, v)
-    x_in = tracker.inverse(m, v)
+def weighted_estimates(m: model.Model, params, v, x_rvm, x_in, nu, particles):
+    """Per variant (VARIANTS order), for the hull's descriptor v (D,), the RVM's f^-1
+    of it x_rvm (d,), f^-1 of it x_in (d,), width nu () and particles (P, d): the
+    weighted mean's joint angles (V, J) and the particles' log-likelihoods (V, P)."""
     out_angles, out_loglik = [], []
     for method, w_input in VARIANTS.values():
         p = params._replace(w_input=jnp.float32(w_input))
@@ -95,18 +94,19 @@ def truth_latent(m: model.Model, angles, x0):
 
 
 @eqx.filter_jit
-def _frame(tr: tracker.Tracker, params, v_hull, angles, key, n_particles: int):
+def _frame(tr: tracker.Tracker, params, v_hull, angles, train_angles, key, n_particles: int):
     """One frame: the variants' estimates (V, J), log-likelihoods (V, P), and each
-    particle's joint angles (P, J), given the true joint angles (J,) degrees."""
+    particle's joint angles (P, J), given the true joint angles (J,) degrees and the
+    poses of the training latents (N, J)."""
     m = tr.model
-    X = m.train_latent
-    train_angles = jax.vmap(lambda x: tracker.pose_from_latent(m, x))(X)
-    x0 = X[jnp.argmin(jnp.sum((train_angles - angles) ** 2, 1))]
+    x0 = m.train_latent[jnp.argmin(jnp.sum((train_angles - angles) ** 2, 1))]
     x_star = truth_latent(m, angles, x0)
     particles = x_star + params.seed_spread * jax.random.normal(
         key, (n_particles,) + x_star.shape, x_star.dtype)
-    nu = tracker.likelihood_width(tr, params, v_hull, tracker.inverse(m, v_hull))
-    angles, loglik = weighted_estimates(m, params, v_hull, nu, particles)
+    x_rvm, _ = rvm.predict(m.inverse_map, v_hull)
+    x_in = tracker.inverse(m, v_hull)
+    nu = tracker.likelihood_width(tr, params, v_hull, x_in)
+    angles, loglik = weighted_estimates(m, params, v_hull, x_rvm, x_in, nu, particles)
     particle_angles = jax.vmap(lambda x: tracker.pose_from_latent(m, x))(particles)
     return angles, loglik, particle_angles
 
@@ -116,6 +116,11 @@ def run_clip(args, motion: str, clip: str) -> dict:
     m, _, _ = table1.trained_model(args.out, motion, clip, clothing, 300, args.seed)
     plans = table1.sized_plans(clip, clothing, 300, args.seed, args.camera_list)
     params = tracker.default_params()
+    # The width reads only the model and the likelihood setting: one tracker serves
+    # every camera count and subject.
+    c0 = args.camera_list[0]
+    tr = tracker.make_tracker(m, plans[c0].rig, plans[c0].grid)
+    train_angles = jax.vmap(lambda x: tracker.pose_from_latent(m, x))(m.train_latent)
     key = jax.random.PRNGKey(args.seed)
     errors = {c: {name: [] for name in VARIANTS} for c in args.camera_list}
     rho = {c: {name: [] for name in VARIANTS} for c in args.camera_list}
@@ -124,18 +129,15 @@ def run_clip(args, motion: str, clip: str) -> dict:
         seq = next(iter(views.values()))
         H = float(seq.subject.height)
         theta = -model.heading(seq.root_rotation)
-        trackers = {c: tracker.make_tracker(m, view.rig, plans[c].grid, body_height=H)
-                    for c, view in views.items()}
         for t in tqdm(range(0, seq.n_frames, args.every), desc=f"{clip} subject {s}"):
             truth = jnp.asarray(seq.joint_angles[t], jnp.float32)
             for c, view in views.items():
-                tr = trackers[c]
                 d, _, _ = table1._hull_descriptor(
                     plans[c], jnp.asarray(view.frame_silhouettes(t)), jnp.float32(H),
                     jnp.asarray([theta[t]], jnp.float32), config=m.config.descriptor)
                 key, k = jax.random.split(key)
                 angles, loglik, particle_angles = _frame(
-                    tr, params, d[0], truth, k, args.particles)
+                    tr, params, d[0], truth, train_angles, k, args.particles)
                 own = np.sqrt(np.mean((np.asarray(particle_angles) - seq.joint_angles[t]) ** 2, 1))
                 for name, a, ll in zip(VARIANTS, np.asarray(angles), np.asarray(loglik)):
                     errors[c][name].append(evaluate.rms_deg(a[None], seq.joint_angles[t][None]))

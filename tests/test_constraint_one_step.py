@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.special import softmax
 
-from jaxvh import gpdm, tracker
+from jaxvh import gpdm, rvm, tracker
 
 # The script and its sibling table1 import as modules from experiments/.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
@@ -23,10 +23,12 @@ def test_m4_estimate_is_the_pose_of_the_softmax_weighted_mean(trained):
     particles = jnp.asarray(particles, jnp.float32)
     v = jnp.asarray(m.train_descriptors[24])
     nu = jnp.float32(0.02)
-    angles, loglik = constraint_one_step.weighted_estimates(m, tracker.default_params(), v, nu,
-                                                            particles)
+    x_rvm, _ = rvm.predict(m.inverse_map, v)
+    x_in = tracker.inverse(m, v)
+    angles, loglik = constraint_one_step.weighted_estimates(m, tracker.default_params(), v, x_rvm,
+                                                            x_in, nu, particles)
     assert angles.shape == (len(constraint_one_step.VARIANTS), m.pose_pca.mean.shape[0])
-    x_in = np.asarray(tracker.inverse(m, v))
+    x_in = np.asarray(x_in)
     c = np.exp(-np.asarray(jax.vmap(lambda x: gpdm.sigma2_V(m.gpdm, x))(particles)))
     w = softmax(-np.sum((x_in - np.asarray(particles)) ** 2, 1) / 0.02 + np.log(c))
     expected = tracker.pose_from_latent(m, jnp.asarray(w @ np.asarray(particles), jnp.float32))
