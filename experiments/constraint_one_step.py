@@ -104,7 +104,7 @@ def _frame(tr: tracker.Tracker, params, v_hull, angles, train_angles, key, n_par
     particles = x_star + params.seed_spread * jax.random.normal(
         key, (n_particles,) + x_star.shape, x_star.dtype)
     x_rvm, _ = rvm.predict(m.inverse_map, v_hull)
-    x_in = tracker.inverse(m, v_hull)
+    x_in = tracker.refine(m, v_hull, x_rvm, tr.inverse)
     nu = tracker.likelihood_width(tr, params, v_hull, x_in)
     angles, loglik = weighted_estimates(m, params, v_hull, x_rvm, x_in, nu, particles)
     particle_angles = jax.vmap(lambda x: tracker.pose_from_latent(m, x))(particles)

@@ -355,11 +355,12 @@ def inverse(model: Model, v, how: str = "refined"):
     averages over its relevance vectors and lands between training poses; the
     refinement inverts the GPDM's own map (see the README's Table 1 notes)."""
     x, _ = rvm.predict(model.inverse_map, v)
-    return _refined(model, v, x, how)
+    return refine(model, v, x, how)
 
 
-def _refined(model: Model, v, x_rvm, how: str):
-    """f^-1(v) (d,) from the RVM's prediction x_rvm (d,) of descriptor v (D,) (`inverse`)."""
+def refine(model: Model, v, x_rvm, how: str):
+    """f^-1(v) (d,) from the RVM's prediction x_rvm (d,) of descriptor v (D,), for a
+    caller that needs both (`inverse` from v alone)."""
     if how not in INVERSES:
         raise ValueError(f"inverse must be one of {INVERSES}, got {how!r}")
     return gpdm.invert(model.gpdm, v, x_rvm) if how == "refined" else x_rvm
@@ -568,7 +569,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
                                                state.theta_step, state.rival_evidence, valid)
     v = V[theta_step]
     x_rvm, _ = rvm.predict(model.inverse_map, v)
-    x_in = _refined(model, v, x_rvm, tracker.inverse)
+    x_in = refine(model, v, x_rvm, tracker.inverse)
 
     if tracker.method in ("M4", "M5"):
         nu = likelihood_width(tracker, params, v, x_in)
