@@ -764,17 +764,24 @@ _dense_jit = eqx.filter_jit(to_dense)
 
 
 def visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve",
-                block: int = 4, max_partial: int = 6144, max_boundary: int = 2048):
+                block: int = 4, max_partial: int | None = None,
+                max_boundary: int | None = None):
     """Visual hull of (C, H, W) bool silhouettes -> bool array of `grid.shape`.
 
     A convenience around `plan` + `carve` + `to_dense`; build the plan once and
-    call `carve` yourself when the rig and grid stay fixed. Raises ValueError for
-    bad input, RuntimeError when a fixed cell list overflows.
+    call `carve` yourself when the rig and grid stay fixed. max_partial /
+    max_boundary: `plan`'s fixed list sizes; left out, `plan`'s defaults, sized up
+    for these silhouettes (`sized_for`) where they would overflow (few cameras, a
+    fine grid). Raises ValueError for bad input, RuntimeError when a list overflows.
     """
-    sil = check_silhouettes(rig, silhouettes)
-    p = plan(rig, grid, block=block, max_partial=max_partial,
-             max_boundary=max_boundary, outside=outside)
-    hull = _carve_jit(p, jnp.asarray(sil))
+    sil = jnp.asarray(check_silhouettes(rig, silhouettes))
+    sizes = {k: v for k, v in (("max_partial", max_partial), ("max_boundary", max_boundary))
+             if v is not None}
+    p = plan(rig, grid, block=block, outside=outside, **sizes)
+    hull = _carve_jit(p, sil)
+    if bool(hull.overflow) and not sizes:
+        p = sized_for(p, [sil], headroom=1.0)
+        hull = _carve_jit(p, sil)
     check_overflow(p, hull)
     return np.asarray(_dense_jit(p, hull))
 

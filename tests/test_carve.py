@@ -98,6 +98,16 @@ def test_overflow_is_reported_not_truncated(rig, grid):
         carve.visual_hull(rig, grid, sil, max_partial=16)
 
 
+def test_hull_from_few_cameras_on_a_fine_grid_sizes_its_lists(rig):
+    # Two cameras and 2-voxel cells: the hull needs more cells than plan()'s defaults.
+    two = rig.subset([0, 2])
+    grid = carve.Grid((-0.64, -0.64, 0.26), 0.01, (128, 128, 128))
+    sil = analytic.silhouettes(two, analytic.SPHERE)
+    assert bool(carve.carve(carve.plan(two, grid, block=2), jnp.asarray(sil)).overflow)
+    np.testing.assert_array_equal(carve.visual_hull(two, grid, sil, block=2),
+                                  carve.dense_visual_hull(two, grid, sil))
+
+
 def test_bad_silhouettes_are_rejected(rig, grid):
     good = np.zeros((rig.n_cameras, rig.height, rig.width), bool)
     with pytest.raises(TypeError, match="bool"):
