@@ -133,8 +133,9 @@ def track(
     likelihood: str = typer.Option("adaptive", help="likelihood width of M4/M5: adaptive (set "
                                                     "per frame from f^-1's least-squares "
                                                     "variance) or fixed (the paper's nu)"),
-    body_height: float = typer.Option(0.0, min=0.0, help="subject height m (0: estimate it from "
-                                                "the visual hulls of the first frames)"),
+    body_height: float = typer.Option(0.0, min=0.0, help="subject height m (0: estimate it "
+                                                         "from the visual hulls of the first "
+                                                         "frames)"),
     seed: int = typer.Option(0, help="seed of the particle filter"),
     params: str = typer.Option("", help="tracker parameter overrides, e.g. "
                                         "process_noise=0.2,nu=0.07 (fast motions: see README)"),
