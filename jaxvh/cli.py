@@ -22,6 +22,11 @@ def _checked_motion(motion: str) -> str:
     return motion
 
 
+def _count(n: int, noun: str) -> str:
+    """'1 camera', '8 cameras'."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 @app.callback()
 def main() -> None:
     """jaxvh: 3-D pose tracking from multi-view silhouettes with visual hull constraints."""
@@ -43,7 +48,7 @@ def demo(
     sizes = (dict(train_frames=40, test_frames=12, gpdm_steps=40, particles=64) if quick
              else dict(train_frames=300, test_frames=150, gpdm_steps=200, particles=256))
     result = demo_run.run(out, motion=motion, cameras=cameras, seed=seed, **sizes)
-    typer.echo(f"\n{result['motion']} in a skirt, {cameras} cameras: trained on "
+    typer.echo(f"\n{result['motion']} in a skirt, {_count(cameras, 'camera')}: trained on "
                f"{result['train_frames']} frames of subject 0 in "
                f"{result['training']['seconds']:.0f} s, tracked {result['test_frames']} "
                f"frames of subject 1")
@@ -74,7 +79,8 @@ def synth(
         raise typer.BadParameter("--clothing must be tight or loose")
     _checked_motion(motion)
     summary = studio.synth_command(motion, clothing, cameras, frames, subject, seed, out)
-    typer.echo(f"{summary['frames']} frames x {summary['cameras']} cameras of "
+    typer.echo(f"{_count(summary['frames'], 'frame')} x "
+               f"{_count(summary['cameras'], 'camera')} of "
                f"{summary['motion']} ({summary['clothing']}) in {summary['seconds']:.1f} s "
                f"-> {summary['path']} ({summary['bytes'] / 1e6:.1f} MB)")
 

@@ -46,3 +46,11 @@ def test_bad_options_are_usage_errors_before_any_work(tmp_path, args, message):
     assert result.exit_code == 2                       # click's usage error, no traceback
     assert isinstance(result.exception, SystemExit)
     assert message in " ".join(result.output.split())  # rich wraps the box's lines
+
+
+def test_synth_reports_the_camera_count_in_words(tmp_path):
+    for n, words in ((1, "1 frame x 1 camera of walk"), (2, "1 frame x 2 cameras of walk")):
+        result = CliRunner().invoke(app, ["synth", "--motion", "walk", "--cameras", str(n),
+                                          "--frames", "1", "--out", str(tmp_path / f"{n}.npz")])
+        assert result.exit_code == 0, result.output
+        assert words in result.output
