@@ -142,6 +142,9 @@ def track(
     body_height: float = typer.Option(0.0, min=0.0, help="subject height m (0: estimate it "
                                                          "from the visual hulls of the first "
                                                          "frames)"),
+    max_gap: int | None = typer.Option(None, min=0, help="empty frames in a row the dynamics "
+                                                         "bridge before the track is lost and "
+                                                         "re-seeded (default: the tracker's)"),
     seed: int = typer.Option(0, help="seed of the particle filter"),
     params: str = typer.Option("", help="tracker parameter overrides, e.g. "
                                         "process_noise=0.2,nu=0.07 (fast motions: see README)"),
@@ -172,6 +175,7 @@ def track(
     try:
         tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
                                   inverse=inverse, likelihood=likelihood,
+                                  **({} if max_gap is None else {"max_gap": max_gap}),
                                   sample_silhouettes=(seq.frame_silhouettes(t) for t in spread))
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None

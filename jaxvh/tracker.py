@@ -52,9 +52,11 @@ worse. With `detection_fraction = jump_probability = 0` it is the paper's filter
 (its weights in the marginal form).
 
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
-silhouettes, a subject out of view) adds no likelihood, draws no particle around
-f^-1, keeps the orientation and marks the track lost; the next good frame re-seeds
-the particles around f^-1 of its descriptor, with a full-circle orientation search.
+silhouettes, a subject out of view) is a missing observation: it adds no likelihood,
+draws no particle around f^-1 and keeps the orientation, and the dynamics carry the
+particles through it. After more than `max_gap` such frames in a row the track is
+lost: the next good frame re-seeds the particles around f^-1 of its descriptor, with
+a full-circle orientation search, as the first frame does.
 No NaN arises: weights live in log space and every ratio has a floor.
 
 Gradients: the step is differentiable in the continuous parameters (nu or nu_scale, w, C^p,
@@ -89,6 +91,7 @@ ORIENTATIONS = ("training", "particles")
 INVERSES = ("refined", "rvm")
 LIKELIHOODS = ("adaptive", "fixed")
 MIN_LIKELIHOOD_WIDTH = 1e-4  # floor of the adaptive nu_t, latent units^2 (a hull explained exactly)
+MAX_GAP = 0  # unusable frames in a row the dynamics bridge (see Degenerate frames above)
 
 
 class Tracker(eqx.Module):
@@ -96,7 +99,8 @@ class Tracker(eqx.Module):
     body_height () m, and the static settings of the step (orientation: how M4/M5
     find theta-hat, one of ORIENTATIONS; inverse: how f^-1 is computed, one of
     INVERSES, see `inverse`; likelihood: M4/M5's likelihood width, one of
-    LIKELIHOODS, see `likelihood_width`)."""
+    LIKELIHOODS, see `likelihood_width`; max_gap: the unusable frames in a row that
+    the dynamics bridge before the track counts as lost)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -105,6 +109,7 @@ class Tracker(eqx.Module):
     n_particles: int = eqx.field(static=True, default=256)
     subdivisions: int = eqx.field(static=True, default=4)
     window: int = eqx.field(static=True, default=8)
+    max_gap: int = eqx.field(static=True, default=MAX_GAP)
     min_surface: int = eqx.field(static=True, default=50)
     orientation: str = eqx.field(static=True, default="training")
     inverse: str = eqx.field(static=True, default="refined")
@@ -208,8 +213,9 @@ class TrackerState(NamedTuple):
     for the paper's order 1); last_inputs (order, d) f^-1 of the last usable hulls,
     newest first; theta_step () int32 index of the last orientation candidate;
     rival_evidence () the decayed sum of how far the best candidate outside the
-    window beat the best inside it; lost () bool: re-seed and search the full circle
-    at the next good frame."""
+    window beat the best inside it; missed () int32 the unusable frames since the
+    last usable one; lost () bool: re-seed and search the full circle at the next
+    good frame (before the first, and after more than Tracker.max_gap missed)."""
 
     key: jax.Array
     particles: jax.Array
@@ -220,6 +226,7 @@ class TrackerState(NamedTuple):
     last_inputs: jax.Array
     theta_step: jax.Array
     rival_evidence: jax.Array
+    missed: jax.Array
     lost: jax.Array
 
 
@@ -241,7 +248,8 @@ class Estimate(NamedTuple):
 
 def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5",
                  body_height: float | None = None, n_particles: int = 256,
-                 subdivisions: int = 4, window: int = 8, min_surface: int = 50,
+                 subdivisions: int = 4, window: int = 8, max_gap: int = MAX_GAP,
+                 min_surface: int = 50,
                  orientation: str = "training", inverse: str = "refined",
                  likelihood: str = "adaptive", sample_silhouettes=None,
                  **plan_options) -> Tracker:
@@ -257,13 +265,14 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
         raise ValueError(f"inverse must be one of {INVERSES}, got {inverse!r}")
     if likelihood not in LIKELIHOODS:
         raise ValueError(f"likelihood must be one of {LIKELIHOODS}, got {likelihood!r}")
-    if n_particles < 1 or subdivisions < 1 or window < 0:
-        raise ValueError("n_particles and subdivisions must be >= 1 and window >= 0")
+    if n_particles < 1 or subdivisions < 1 or window < 0 or max_gap < 0:
+        raise ValueError("n_particles and subdivisions must be >= 1, window and max_gap >= 0")
     p = carve.plan(rig, grid, **plan_options)
     if sample_silhouettes is not None:
         p = carve.sized_for(p, sample_silhouettes)
     tracker = Tracker(model, p, jnp.float32(model.body_height), method, n_particles,
-                      subdivisions, window, min_surface, orientation, inverse, likelihood)
+                      subdivisions, window, max_gap, min_surface, orientation, inverse,
+                      likelihood)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -409,7 +418,7 @@ def init(tracker: Tracker, params: TrackerParams, key, first_silhouettes=None) -
                          history=jnp.zeros((P, order - 1, d), jnp.float32),
                          last_inputs=jnp.zeros((order, d), jnp.float32),
                          theta_step=jnp.int32(0), rival_evidence=jnp.float32(0.0),
-                         lost=jnp.bool_(True))
+                         missed=jnp.int32(0), lost=jnp.bool_(True))
     if first_silhouettes is None:
         return state
     sil = carve.check_silhouettes(tracker.plan.rig, first_silhouettes)
@@ -610,10 +619,12 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
 
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
     inputs = jnp.concatenate([x_in[None], state.last_inputs[:-1]])
+    missed = jnp.where(valid, 0, state.missed + 1)
     new_state = new_prior._replace(key=key,
                                    last_inputs=jnp.where(valid, inputs, state.last_inputs),
                                    theta_step=theta_step, rival_evidence=evidence,
-                                   lost=~valid)
+                                   missed=missed,
+                                   lost=~valid & (state.lost | (missed > tracker.max_gap)))
     return new_state, Estimate(angles, latent, theta, valid, ess, overflow,
                                jnp.asarray(nu, jnp.float32))
 

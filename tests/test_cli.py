@@ -38,6 +38,8 @@ def test_a_missing_input_file_is_refused_in_one_line_before_anything_loads(tmp_p
      "'--particles': Input should be greater than or equal to 1"),
     (["track", "{empty}", "--model", "{empty}", "--body-height", "-1.7"],
      "'--body-height': Input should be greater than or equal"),
+    (["track", "{empty}", "--model", "{empty}", "--max-gap", "-1"],
+     "'--max-gap': Input should be greater than or equal to 0"),
     (["train", "{empty}", "--dynamics-order", "3"], "must be 1, 2 or auto")])
 def test_bad_options_are_usage_errors_before_any_work(tmp_path, args, message):
     empty = tmp_path / "empty.npz"           # exists: only the option is wrong

@@ -250,7 +250,7 @@ def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
         prior_means=jnp.asarray(means), log_weights=jnp.asarray(log_w, jnp.float32),
         prior_spread=jnp.float32(spread), history=jnp.zeros((P, 0, d)),
         last_inputs=last_input[None], theta_step=jnp.int32(0),
-        rival_evidence=jnp.float32(0.0), lost=jnp.bool_(False))
+        rival_evidence=jnp.float32(0.0), missed=jnp.int32(0), lost=jnp.bool_(False))
     eps, share = 0.2, 0.3
     params = tracker.default_params()._replace(jump_probability=jnp.float32(eps),
                                                detection_fraction=jnp.float32(share),
@@ -511,3 +511,22 @@ def test_a_heading_turned_back_to_front_is_recovered_by_the_rival(trained, test_
     alone, _ = turned_frames(tracker.default_params()._replace(rival_margin=jnp.float32(1e9)))
     assert with_rival <= 12 and np.median(err[with_rival:]) < 15, err
     assert alone == len(err)          # the window alone never turns it back here
+
+
+@pytest.mark.parametrize("max_gap", [0, 2])
+def test_a_gap_longer_than_max_gap_loses_the_track_and_a_good_frame_finds_it(trained, test_seq,
+                                                                              max_gap):
+    _, m, _ = trained
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M4", n_particles=16,
+                              body_height=test_seq.subject.height, max_gap=max_gap)
+    params = tracker.default_params()
+    good = jnp.asarray(test_seq.frame_silhouettes(0))
+    state = tracker.init(tr, params, jax.random.key(0), good)
+    assert not bool(state.lost)
+    seen = []
+    for f in [jnp.zeros_like(good)] * 3 + [good]:
+        state, est = tracker.step_jit(tr, params, state, f)
+        seen.append((int(state.missed), bool(state.lost), bool(est.valid)))
+    lost_after = [missed > max_gap for missed in (1, 2, 3)]
+    assert seen == [(1, lost_after[0], False), (2, lost_after[1], False),
+                    (3, lost_after[2], False), (0, False, True)]
