@@ -91,7 +91,10 @@ ORIENTATIONS = ("training", "particles")
 INVERSES = ("refined", "rvm")
 LIKELIHOODS = ("adaptive", "fixed")
 MIN_LIKELIHOOD_WIDTH = 1e-4  # floor of the adaptive nu_t, latent units^2 (a hull explained exactly)
-MAX_GAP = 0  # unusable frames in a row the dynamics bridge (see Degenerate frames above)
+# Unusable frames in a row the dynamics bridge (Degenerate frames, above): of 1, 3, 5
+# and 15, the longest gap up to which bridging erred less than re-seeding on
+# validation subjects 6-7 (README, Tracking: empty frames).
+MAX_GAP = 3
 
 
 class Tracker(eqx.Module):
