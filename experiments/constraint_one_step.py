@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -49,21 +48,10 @@ def parse_args(argv):
     ap.add_argument("--every", type=int, default=5)
     ap.add_argument("--cameras", default="8,4")
     ap.add_argument("--particles", type=int, default=256)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("table1"),
-                    help="a table1 run's OUT: its models/ are read, or trained there")
-    ap.add_argument("--json", action="store_true", help="print the result as JSON last")
+    table1.add_model_folder_options(ap)
     args = ap.parse_args(argv)
     args.clip_pairs = table1.clip_pairs(ap, args.clips)
-    try:
-        args.subject_list = [int(s) for s in args.subjects.split(",") if s]
-        args.camera_list = [int(c) for c in args.cameras.split(",") if c]
-    except ValueError:
-        ap.error("--subjects and --cameras must be comma-separated integers")
-    if not args.subject_list or min(args.subject_list) < 1:
-        ap.error(f"--subjects must be subject numbers >= 1, got {args.subjects}")
-    if not args.camera_list or min(args.camera_list) < 1:
-        ap.error(f"--cameras must be positive camera counts, got {args.cameras}")
+    table1.subjects_and_cameras(ap, args)
     if args.every < 1 or args.particles < 2:
         ap.error("--every must be >= 1 and --particles >= 2")
     return args

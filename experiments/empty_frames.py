@@ -56,23 +56,15 @@ def parse_args(argv):
     ap.add_argument("--particles", type=int, default=256)
     ap.add_argument("--max-gap", type=int, default=tracker.MAX_GAP,
                     help="the tracker's max_gap: unusable frames in a row it bridges")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("table1"),
-                    help="a table1 run's OUT: its models/ are read, or trained there")
-    ap.add_argument("--json", action="store_true", help="print the result as JSON last")
+    table1.add_model_folder_options(ap)
     args = ap.parse_args(argv)
     args.clip_pairs = table1.clip_pairs(ap, args.clips)
+    table1.subjects_and_cameras(ap, args)
     try:
-        args.subject_list = [int(s) for s in args.subjects.split(",") if s]
-        args.camera_list = [int(c) for c in args.cameras.split(",") if c]
         args.gaps = sorted(int(g) for g in args.blank.split(",") if g)
     except ValueError:
-        ap.error("--subjects, --cameras and --blank must be comma-separated integers")
+        ap.error(f"--blank must be comma-separated frame numbers, got {args.blank}")
     args.method_list = [m for m in args.methods.split(",") if m]
-    if not args.subject_list or min(args.subject_list) < 1:
-        ap.error(f"--subjects must be subject numbers >= 1, got {args.subjects}")
-    if not args.camera_list or min(args.camera_list) < 1:
-        ap.error(f"--cameras must be positive camera counts, got {args.cameras}")
     if not args.method_list or set(args.method_list) - set(tracker.METHODS):
         ap.error(f"--methods must be among {','.join(tracker.METHODS)}, got {args.methods}")
     if (args.gap_length < 1 or not 1 <= args.hold <= args.window or args.tolerance <= 0

@@ -86,6 +86,29 @@ def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
     return pairs
 
 
+def add_model_folder_options(ap: argparse.ArgumentParser) -> None:
+    """--seed, --out (a table1 run's OUT, whose models/ the script reads or trains
+    into) and --json, for the scripts that track with table1's models."""
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("table1"),
+                    help="a table1 run's OUT: its models/ are read, or trained there")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON last")
+
+
+def subjects_and_cameras(ap: argparse.ArgumentParser, args) -> None:
+    """args.subjects and args.cameras ("6,7", "8,4") -> args.subject_list (subject
+    numbers >= 1) and args.camera_list (camera counts >= 1); a usage error if not."""
+    try:
+        args.subject_list = [int(s) for s in args.subjects.split(",") if s]
+        args.camera_list = [int(c) for c in args.cameras.split(",") if c]
+    except ValueError:
+        ap.error("--subjects and --cameras must be comma-separated integers")
+    if not args.subject_list or min(args.subject_list) < 1:
+        ap.error(f"--subjects must be subject numbers >= 1, got {args.subjects}")
+    if not args.camera_list or min(args.camera_list) < 1:
+        ap.error(f"--cameras must be positive camera counts, got {args.cameras}")
+
+
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", default="dance=dance_a,exercise=jump,walking=walk",
