@@ -10,7 +10,8 @@ track's per-frame RMS joint-angle error minus the unbroken track's (the excess) 
 the `--window` frames after the gap, and the frames until the excess is within
 `--tolerance` degrees for `--hold` frames in a row (counted from the first frame
 after the gap; None when not within the window); per track whether every estimate
-is finite and whether the frames marked lost are exactly the emptied ones. A PNG
+is finite and whether the frames marked unusable (`Estimate.valid` false) are
+exactly the emptied ones (`lost_exactly_the_empty_frames`). A PNG
 plots both error curves of the first clip's first track.
 
     python experiments/empty_frames.py --clips dance=dance_b,walking=run --json
@@ -198,7 +199,7 @@ def main(argv=None) -> dict:
                                    for c, by in cells.items()}
     result["wall_s"] = round(time.perf_counter() - start, 1)
     windows = [f"{a}-{b}" for a, b in EXCESS_WINDOWS]
-    print(f"| clip | cameras | method | finite | lost = empty | frames to recover "
+    print(f"| clip | cameras | method | finite | invalid = empty | frames to recover "
           f"(median / max; not back in {args.window}) | excess deg, frames "
           f"{' / '.join(windows)} | RMS unbroken / broken |")
     print("|---|---|---|---|---|---|---|---|")
