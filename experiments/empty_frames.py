@@ -104,11 +104,11 @@ def recovery(err_unbroken, err_broken, gaps, gap_length: int, tolerance: float,
     return out
 
 
-def track_pair(tr, params, key, seq, lost: list[int]) -> tuple[dict, dict]:
-    """The unbroken and the broken track (`evaluate.run_sequence`, the same key) of seq
-    with the frames `lost` emptied."""
+def track_pair(tr, params, key, seq, broken) -> tuple[dict, dict]:
+    """The tracks (`evaluate.run_sequence`, the same key) of seq and of broken, seq with
+    some frames emptied (`blanked`)."""
     return (evaluate.run_sequence(tr, params, key, seq, progress=False),
-            evaluate.run_sequence(tr, params, key, blanked(seq, lost), progress=False))
+            evaluate.run_sequence(tr, params, key, broken, progress=False))
 
 
 def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
@@ -123,11 +123,12 @@ def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
                                     args.camera_list)
         key = jax.random.fold_in(jax.random.PRNGKey(0), s)
         for c, view in views.items():
+            broken = blanked(view, lost)          # one copy of the frames per view
             for meth in args.method_list:
                 tr = tracker.Tracker(m, plans[c], jnp.float32(view.subject.height),
                                      n_particles=args.particles, method=meth,
                                      max_gap=args.max_gap)
-                good, bad = track_pair(tr, params, key, view, lost)
+                good, bad = track_pair(tr, params, key, view, broken)
                 finite = all(bool(np.isfinite(bad[k]).all())
                              for k in ("joint_angles", "latent", "theta"))
                 cells[str(c)][meth].append({
@@ -163,6 +164,11 @@ def _figure(good, bad, lost, title, path):
 EXCESS_WINDOWS = ((1, 3), (4, 10), (11, 30))   # frames after a gap, inclusive
 
 
+def _mean_or_none(values):
+    """The mean of values, None for none (a window past --window)."""
+    return float(np.mean(values)) if values else None
+
+
 def summary(cell: list[dict]) -> dict:
     """One (clip, cameras, method) cell's tracks -> the figures the table prints: the
     gaps' frames to recover (median, max, how many not recovered) and their mean
@@ -176,8 +182,8 @@ def summary(cell: list[dict]) -> dict:
             "gaps": len(gaps), "not_recovered": len(frames) - len(recovered),
             "frames_to_recover_median": float(np.median(recovered)) if recovered else None,
             "frames_to_recover_max": max(recovered) if recovered else None,
-            "excess_deg": {f"{a}-{b}": float(np.mean([e for g in gaps
-                                                      for e in g["excess_deg"][a - 1:b]]))
+            "excess_deg": {f"{a}-{b}": _mean_or_none([e for g in gaps
+                                                      for e in g["excess_deg"][a - 1:b]])
                            for a, b in EXCESS_WINDOWS},
             "rms_deg_unbroken": float(np.mean([t["rms_deg_unbroken"] for t in cell])),
             "rms_deg_broken": float(np.mean([t["rms_deg_broken"] for t in cell]))}
@@ -211,7 +217,8 @@ def main(argv=None) -> dict:
                       f"{s['lost_exactly_the_empty_frames']} | "
                       f"{'-' if med is None else f'{med:g}'} / {'-' if top is None else top}"
                       f"; {s['not_recovered']} of {s['gaps']} | "
-                      + " / ".join(f"{s['excess_deg'][w]:+.2f}" for w in windows) + " | "
+                      + " / ".join("-" if s["excess_deg"][w] is None
+                                   else f"{s['excess_deg'][w]:+.2f}" for w in windows) + " | "
                       f"{s['rms_deg_unbroken']:.2f} / {s['rms_deg_broken']:.2f} |")
     print(f"figure: {figure}")
     if args.json:

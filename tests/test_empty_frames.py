@@ -41,7 +41,8 @@ def test_a_broken_track_equals_the_unbroken_one_up_to_its_gap_and_stays_finite(t
     seq = synth.generate("walk", "loose", 8, 8, subject=2, seed=0, progress=False)
     tr = tracker.make_tracker(m, seq.rig, seq.grid, method="M5",
                               body_height=seq.subject.height, n_particles=32)
-    good, bad = empty_frames.track_pair(tr, tracker.default_params(), jax.random.key(0), seq, [4])
+    good, bad = empty_frames.track_pair(tr, tracker.default_params(), jax.random.key(0), seq,
+                                        empty_frames.blanked(seq, [4]))
     np.testing.assert_array_equal(bad["joint_angles"][:4], good["joint_angles"][:4])
     assert list(np.flatnonzero(~bad["valid"])) == [4] and good["valid"].all()
     assert np.isfinite(bad["joint_angles"]).all() and np.isfinite(bad["latent"]).all()
@@ -53,3 +54,13 @@ def test_a_broken_track_equals_the_unbroken_one_up_to_its_gap_and_stays_finite(t
 def test_bad_arguments_are_usage_errors(argv):
     with pytest.raises(SystemExit):
         empty_frames.parse_args(argv)
+
+
+def test_summary_averages_the_excess_per_window_and_leaves_windows_past_the_data_empty():
+    track = {"finite": True, "lost_exactly_the_empty_frames": True, "rms_deg_unbroken": 2.0,
+             "rms_deg_broken": 2.5,
+             "gaps": [{"frames_to_recover": 2, "excess_deg": [3.0, 1.0, 2.0, 0.0, 1.0]},
+                      {"frames_to_recover": None, "excess_deg": [6.0, 0.0, 0.0, 4.0, 2.0]}]}
+    s = empty_frames.summary([track])
+    assert s["excess_deg"] == {"1-3": 2.0, "4-10": 1.75, "11-30": None}
+    assert (s["gaps"], s["not_recovered"], s["frames_to_recover_max"]) == (2, 1, 2)
