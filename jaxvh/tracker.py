@@ -54,7 +54,8 @@ worse. With `detection_fraction = jump_probability = 0` it is the paper's filter
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
 silhouettes, a subject out of view) is a missing observation: it adds no likelihood,
 draws no particle around f^-1 and keeps the orientation, and the dynamics carry the
-particles through it. After more than `max_gap` such frames in a row the track is
+particles, and the last frames' f^-1 that the jump and the detection particles read,
+through it. After more than `max_gap` such frames in a row the track is
 lost: the next good frame re-seeds the particles around f^-1 of its descriptor, with
 a full-circle orientation search, as the first frame does.
 No NaN arises: weights live in log space and every ratio has a floor.
@@ -213,12 +214,13 @@ class TrackerState(NamedTuple):
     prior_means (P, d), log-weights log_weights (P,) (normalised) and prior_spread ()
     latent std; history (P, order - 1, d) the points before each particle on its
     path, newest first (what the GPDM's dynamics of that order read besides it; none
-    for the paper's order 1); last_inputs (order, d) f^-1 of the last usable hulls,
-    newest first; theta_step () int32 index of the last orientation candidate;
-    rival_evidence () the decayed sum of how far the best candidate outside the
-    window beat the best inside it; missed () int32 the unusable frames since the
-    last usable one; lost () bool: re-seed and search the full circle at the next
-    good frame (before the first, and after more than Tracker.max_gap missed)."""
+    for the paper's order 1); last_inputs (order, d) f^-1 of the last hulls, newest
+    first (the dynamics' prediction in place of an unusable frame's); theta_step ()
+    int32 index of the last orientation candidate; rival_evidence () the decayed sum
+    of how far the best candidate outside the window beat the best inside it; missed
+    () int32 the unusable frames since the last usable one; lost () bool: re-seed and
+    search the full circle at the next good frame (before the first, and after more
+    than Tracker.max_gap missed)."""
 
     key: jax.Array
     particles: jax.Array
@@ -621,10 +623,17 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
             angles, latent = pose_from_latent(model, x_in), x_in
 
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
-    inputs = jnp.concatenate([x_in[None], state.last_inputs[:-1]])
+    # f^-1 of this hull, or on an unusable frame where the dynamics carry the last ones
+    # (the missed detection predicted), so that after a bridged gap the jump's target
+    # and the detection particles' histories are the right number of frames old; at
+    # rest at a re-seed, as in `init`.
+    newest = jnp.where(valid, x_in, gpdm.mu_X(model.gpdm, state.last_inputs))
+    inputs = jnp.where(state.lost, jnp.broadcast_to(newest, state.last_inputs.shape),
+                       jnp.concatenate([newest[None], state.last_inputs[:-1]]))
     missed = jnp.where(valid, 0, state.missed + 1)
     new_state = new_prior._replace(key=key,
-                                   last_inputs=jnp.where(valid, inputs, state.last_inputs),
+                                   last_inputs=jnp.where(valid | ~state.lost, inputs,
+                                                         state.last_inputs),
                                    theta_step=theta_step, rival_evidence=evidence,
                                    missed=missed,
                                    lost=~valid & (state.lost | (missed > tracker.max_gap)))

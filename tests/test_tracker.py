@@ -230,6 +230,40 @@ def test_second_order_prior_reads_each_particle_and_the_point_before_it(
     assert np.all(np.isfinite(est.joint_angles)) and not est.valid[12]
 
 
+def test_a_bridged_gap_predicts_the_missed_inputs_and_a_reseed_sets_them_at_rest(
+        trained_second_order, test_seq):
+    """Through unusable frames the last frames' f^-1 move on by the dynamics (mu_X, the
+    closed-form GP mean checked in test_gpdm), newest first, so the next good frame's
+    history is one frame old; once the track is lost they stay, and the re-seed sets
+    them all to f^-1 of its frame."""
+    m = trained_second_order
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M4", n_particles=16,
+                              body_height=test_seq.subject.height, max_gap=2)
+    params = tracker.default_params()
+    good = jnp.asarray(test_seq.frame_silhouettes(0))
+    empty = jnp.zeros_like(good)
+    state = tracker.init(tr, params, jax.random.key(0), good)
+    for frame in (empty, empty):
+        before = np.asarray(state.last_inputs)
+        state, _ = tracker.step_jit(tr, params, state, frame)
+        predicted = np.asarray(gpdm.mu_X(m.gpdm, jnp.asarray(before)))
+        np.testing.assert_allclose(np.asarray(state.last_inputs),
+                                   np.stack([predicted, before[0]]), atol=1e-5)
+    before = np.asarray(state.last_inputs)
+    state, _ = tracker.step_jit(tr, params, state, good)
+    np.testing.assert_array_equal(np.asarray(state.last_inputs)[1], before[0])
+    for k in range(4):                # the third empty frame loses the track
+        state, _ = tracker.step_jit(tr, params, state, empty)
+        if k == 2:
+            kept = np.asarray(state.last_inputs)
+        assert bool(state.lost) == (k >= 2)
+    np.testing.assert_array_equal(np.asarray(state.last_inputs), kept)
+    state, _ = tracker.step_jit(tr, params, state, good)
+    inputs = np.asarray(state.last_inputs)
+    assert not bool(state.lost) and not np.allclose(inputs[0], kept[0])
+    np.testing.assert_array_equal(inputs[1], inputs[0])
+
+
 def test_proposal_weights_give_the_prior_mean_by_importance_sampling(trained):
     """Weighted by exp(log p - log q), the proposed particles (a share drawn around
     f^-1, broad enough to cover the jump target) estimate the prior's first two
