@@ -1,13 +1,6 @@
-import importlib.util
-from pathlib import Path
-
+import broad_frames  # experiments/, on the tests' path (pyproject.toml)
 import numpy as np
 import pytest
-
-spec = importlib.util.spec_from_file_location(
-    "broad_frames", Path(__file__).resolve().parent.parent / "experiments" / "broad_frames.py")
-broad_frames = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(broad_frames)
 
 
 def _save(folder, name, **arrays):

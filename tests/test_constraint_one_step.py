@@ -1,6 +1,4 @@
-import sys
-from pathlib import Path
-
+import constraint_one_step  # experiments/, on the tests' path (pyproject.toml)
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,10 +6,6 @@ import pytest
 from scipy.special import softmax
 
 from jaxvh import gpdm, rvm, tracker
-
-# The script and its sibling table1 import as modules from experiments/.
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
-import constraint_one_step
 
 
 def test_m4_estimate_is_the_pose_of_the_softmax_weighted_mean(trained):

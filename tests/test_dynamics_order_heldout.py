@@ -1,17 +1,9 @@
-import importlib.util
-from pathlib import Path
-
+import dynamics_order_heldout as heldout  # experiments/, on the tests' path (pyproject.toml)
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxvh import gp
-
-spec = importlib.util.spec_from_file_location(
-    "dynamics_order_heldout",
-    Path(__file__).resolve().parent.parent / "experiments" / "dynamics_order_heldout.py")
-heldout = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(heldout)
 
 
 def test_the_leave_one_out_means_are_those_of_the_gp_refitted_without_the_point(rng):

@@ -1,15 +1,9 @@
-import sys
-from pathlib import Path
-
+import empty_frames  # experiments/, on the tests' path (pyproject.toml)
 import jax
 import numpy as np
 import pytest
 
 from jaxvh import synth, tracker
-
-# The script and its sibling table1 import as modules from experiments/.
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
-import empty_frames
 
 
 def test_recovery_counts_frames_until_the_excess_stays_within_tolerance():

@@ -1,19 +1,9 @@
-import importlib.util
-import sys
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
+import latent_calibration  # experiments/, on the tests' path (pyproject.toml)
 import numpy as np
 
 from jaxvh import descriptor, tracker
-
-EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
-sys.path.insert(0, str(EXPERIMENTS))   # the script imports its sibling table1
-spec = importlib.util.spec_from_file_location("latent_calibration",
-                                              EXPERIMENTS / "latent_calibration.py")
-latent_calibration = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(latent_calibration)
 
 
 def test_bartlett_weights_are_a_positive_semidefinite_correlation_within_each_half():

@@ -1,14 +1,8 @@
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-spec = importlib.util.spec_from_file_location(
-    "table1", Path(__file__).resolve().parent.parent / "experiments" / "table1.py")
-table1 = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(table1)
+import table1  # experiments/, on the tests' path (pyproject.toml)
 
 
 class _Rendered(Exception):
