@@ -101,8 +101,9 @@ def _frame(tr: tracker.Tracker, params, v_hull, angles, train_angles, key, n_par
 
 def run_clip(args, motion: str, clip: str) -> dict:
     clothing = "tight" if motion in table1.TIGHT else "loose"
-    m, _, _ = table1.trained_model(args.out, motion, clip, clothing, 300, args.seed)
-    plans = table1.sized_plans(clip, clothing, 300, args.seed, args.camera_list)
+    m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
+                                   args.seed)
+    plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.camera_list)
     params = tracker.default_params()
     # The width reads only the model and the likelihood setting: one tracker serves
     # every camera count and subject.
@@ -139,7 +140,8 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     start = time.perf_counter()
     result = {"config": {k: getattr(args, k) for k in
-                         ("clips", "subjects", "every", "cameras", "particles", "seed")},
+                         ("clips", "subjects", "every", "cameras", "particles", "seed",
+                          "train_frames")},
               "clips": {}}
     for motion, clip in args.clip_pairs:
         result["clips"][clip] = run_clip(args, motion, clip)

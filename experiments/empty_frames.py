@@ -113,17 +113,18 @@ def track_pair(tr, params, key, seq, broken) -> tuple[dict, dict]:
 
 def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
     clothing = "tight" if motion in table1.TIGHT else "loose"
-    m, _, _ = table1.trained_model(args.out, motion, clip, clothing, 300, args.seed)
-    plans = table1.sized_plans(clip, clothing, 300, args.seed, args.camera_list)
+    m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
+                                   args.seed)
+    plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.camera_list)
     params = tracker.default_params()
-    lost = [g + i for g in args.gaps for i in range(args.gap_length)]
+    emptied = [g + i for g in args.gaps for i in range(args.gap_length)]
     cells = {str(c): {meth: [] for meth in args.method_list} for c in args.camera_list}
     for s in tqdm(args.subject_list, desc=f"{clip} subjects"):
         views = table1.studio_views(clip, clothing, args.frames, s, args.seed,
                                     args.camera_list)
         key = jax.random.fold_in(jax.random.PRNGKey(0), s)
         for c, view in views.items():
-            broken = blanked(view, lost)          # one copy of the frames per view
+            broken = blanked(view, emptied)       # one copy of the frames per view
             for meth in args.method_list:
                 tr = tracker.Tracker(m, plans[c], jnp.float32(view.subject.height),
                                      n_particles=args.particles, method=meth,
@@ -134,7 +135,7 @@ def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
                 cells[str(c)][meth].append({
                     "subject": s, "finite": finite,
                     "lost_exactly_the_empty_frames":
-                        bool(np.array_equal(np.flatnonzero(~bad["valid"]), lost)),
+                        bool(np.array_equal(np.flatnonzero(~bad["valid"]), emptied)),
                     "unbroken_lost_frames": int((~good["valid"]).sum()),
                     "rms_deg_unbroken": table1.sequence_rms(good),
                     "rms_deg_broken": table1.sequence_rms(bad),
@@ -142,17 +143,17 @@ def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
                                      args.gap_length, args.tolerance, args.window,
                                      args.hold)})
                 if figure_path is not None:
-                    _figure(good, bad, lost, f"{clip}, subject {s}, {c} cameras, {meth}",
+                    _figure(good, bad, emptied, f"{clip}, subject {s}, {c} cameras, {meth}",
                             figure_path)
                     figure_path = None
     return cells
 
 
-def _figure(good, bad, lost, title, path):
+def _figure(good, bad, emptied, title, path):
     fig, ax = plt.subplots(figsize=(9, 3.2))
     ax.plot(good["rms_deg"], lw=1, label="unbroken")
     ax.plot(bad["rms_deg"], lw=1, label="with empty frames")
-    for t in lost:
+    for t in emptied:
         ax.axvline(t, color="k", lw=0.5, ls=":")
     ax.set(xlabel="frame", ylabel="RMS joint-angle error (deg)", title=title)
     ax.legend()
@@ -195,7 +196,7 @@ def main(argv=None) -> dict:
     result = {"config": {k: getattr(args, k) for k in
                          ("clips", "subjects", "cameras", "methods", "frames", "blank",
                           "gap_length", "tolerance", "window", "hold", "particles", "max_gap",
-                          "seed")},
+                          "seed", "train_frames")},
               "clips": {}, "summary": {}}
     figure = args.out / "empty_frames.png"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -87,9 +87,12 @@ def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
 
 
 def add_model_folder_options(ap: argparse.ArgumentParser) -> None:
-    """--seed, --out (a table1 run's OUT, whose models/ the script reads or trains
-    into) and --json, for the scripts that track with table1's models."""
+    """--seed, --train-frames (the models' training frames), --out (a table1 run's
+    OUT, whose models/ the script reads or trains into) and --json, for the scripts
+    that track with table1's models."""
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-frames", type=int, default=300,
+                    help="frames of the models' training sequence, as table1's")
     ap.add_argument("--out", type=Path, default=Path("table1"),
                     help="a table1 run's OUT: its models/ are read, or trained there")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")

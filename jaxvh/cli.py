@@ -175,7 +175,7 @@ def track(
     try:
         tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
                                   inverse=inverse, likelihood=likelihood,
-                                  **({} if max_gap is None else {"max_gap": max_gap}),
+                                  max_gap=tracker.MAX_GAP if max_gap is None else max_gap,
                                   sample_silhouettes=(seq.frame_silhouettes(t) for t in spread))
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None

@@ -623,17 +623,17 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
             angles, latent = pose_from_latent(model, x_in), x_in
 
     theta = theta_step.astype(jnp.float32) * (2 * jnp.pi / tracker.n_candidates)
-    # f^-1 of this hull, or on an unusable frame where the dynamics carry the last ones
-    # (the missed detection predicted), so that after a bridged gap the jump's target
-    # and the detection particles' histories are the right number of frames old; at
-    # rest at a re-seed, as in `init`.
+    # The last frames' f^-1 move on by f^-1 of this hull, or on an unusable frame by
+    # where the dynamics carry them (the missed detection predicted), so that after a
+    # bridged gap the jump's target and the detection particles' histories are the
+    # right number of frames old; a re-seed sets them at rest, as `init` does, and a
+    # lost track keeps them.
     newest = jnp.where(valid, x_in, gpdm.mu_X(model.gpdm, state.last_inputs))
-    inputs = jnp.where(state.lost, jnp.broadcast_to(newest, state.last_inputs.shape),
-                       jnp.concatenate([newest[None], state.last_inputs[:-1]]))
+    pushed = jnp.concatenate([newest[None], state.last_inputs[:-1]])
+    reseeded = jnp.where(valid, jnp.broadcast_to(x_in, pushed.shape), state.last_inputs)
     missed = jnp.where(valid, 0, state.missed + 1)
     new_state = new_prior._replace(key=key,
-                                   last_inputs=jnp.where(valid | ~state.lost, inputs,
-                                                         state.last_inputs),
+                                   last_inputs=jnp.where(state.lost, reseeded, pushed),
                                    theta_step=theta_step, rival_evidence=evidence,
                                    missed=missed,
                                    lost=~valid & (state.lost | (missed > tracker.max_gap)))
