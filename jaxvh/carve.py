@@ -246,19 +246,24 @@ LIST_FIELDS = ("max_partial", "max_boundary", "max_coarse", "max_tests")
 _NEEDS = ("n_partial", "n_boundary", "n_coarse", "n_tests")
 
 
+def _probe(p: CarvePlan) -> CarvePlan:
+    """The plan with lists large enough to measure what a frame needs: 4 x its own
+    sizes, at least twice `plan`'s defaults, at most what the grid and rig allow."""
+    n_cells = int(np.prod(p.cells_shape))
+    caps = (n_cells, n_cells, max(1, n_cells // COARSE ** 3 + 1), n_cells * p.rig.n_cameras)
+    defaults = (6144, 2048, 2048, 16384)      # plan()'s, the probe starts above them
+    return dataclasses.replace(p, **{k: min(cap, max(4 * getattr(p, k), 2 * d))
+                                     for k, cap, d in zip(LIST_FIELDS, caps, defaults)})
+
+
 def sized_for(p: CarvePlan, frames, headroom: float = 1.5, granule: int = 256) -> CarvePlan:
     """The plan with its fixed lists sized for sample frames (an iterable of (C, H, W)
     bool silhouettes): `headroom` x the most any frame needs, rounded up to a multiple
     of `granule`, and never smaller than the plan's own sizes. The arrays are shared."""
-    n_cells = int(np.prod(p.cells_shape))
-    caps = (n_cells, n_cells, max(1, n_cells // COARSE ** 3 + 1), n_cells * p.rig.n_cameras)
-    defaults = (6144, 2048, 2048, 16384)      # plan()'s, the probe starts above them
-    probe = dataclasses.replace(p, **{k: min(cap, max(4 * getattr(p, k), 2 * d))
-                                      for k, cap, d in zip(LIST_FIELDS, caps, defaults)})
-    carve_jit = eqx.filter_jit(carve)
+    probe = _probe(p)
     need = np.zeros(len(_NEEDS), int)
     for sil in frames:
-        hull = carve_jit(probe, jnp.asarray(check_silhouettes(p.rig, sil)))
+        hull = _carve_jit(probe, jnp.asarray(check_silhouettes(p.rig, sil)))
         check_overflow(probe, hull)
         need = np.maximum(need, [int(getattr(hull, k)) for k in _NEEDS])
     sizes = {k: max(getattr(p, k), int(np.ceil(headroom * n / granule)) * granule)
@@ -637,6 +642,10 @@ def to_dense(p: CarvePlan, hull: SparseHull):
     return cells.reshape(p.grid.shape)
 
 
+_carve_jit = eqx.filter_jit(carve)
+_dense_jit = eqx.filter_jit(to_dense)
+
+
 def _pack(occ):
     """(S, b, b, b) bool -> (S, b) uint32: per x-slab i, bit j * b + k set iff voxel
     (i, j, k) is. A sum of selects: XLA's CPU reduces small axes slowly."""
@@ -759,8 +768,18 @@ def check_silhouettes(rig: Rig, silhouettes):
     return sil
 
 
-_carve_jit = eqx.filter_jit(carve)
-_dense_jit = eqx.filter_jit(to_dense)
+def dense_hull(p: CarvePlan, silhouettes, grow: bool = True) -> np.ndarray:
+    """The visual hull of (C, H, W) bool silhouettes with a built plan (e.g. a
+    tracker's, `Tracker.plan`) -> bool array of the grid's shape. Where the plan's
+    lists overflow, `grow` carves once more with lists 4 x as long (`sized_for`'s
+    probe). Raises ValueError for bad input, RuntimeError when a list overflows."""
+    sil = jnp.asarray(check_silhouettes(p.rig, silhouettes))
+    hull = _carve_jit(p, sil)
+    if grow and bool(hull.overflow):
+        p = _probe(p)
+        hull = _carve_jit(p, sil)
+    check_overflow(p, hull)
+    return np.asarray(_dense_jit(p, hull))
 
 
 def visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve",
@@ -768,22 +787,17 @@ def visual_hull(rig: Rig, grid: Grid, silhouettes, *, outside: str = "carve",
                 max_boundary: int | None = None):
     """Visual hull of (C, H, W) bool silhouettes -> bool array of `grid.shape`.
 
-    A convenience around `plan` + `carve` + `to_dense`; build the plan once and
-    call `carve` yourself when the rig and grid stay fixed. max_partial /
-    max_boundary: `plan`'s fixed list sizes; left out, `plan`'s defaults, sized up
-    for these silhouettes (`sized_for`) where they would overflow (few cameras, a
-    fine grid). Raises ValueError for bad input, RuntimeError when a list overflows.
+    A convenience around `plan` + `dense_hull`; build the plan once and call `carve`
+    yourself when the rig and grid stay fixed. max_partial / max_boundary: `plan`'s
+    fixed list sizes, kept as given; left out, `plan`'s defaults, grown where they
+    overflow (few cameras, a fine grid). Raises ValueError for bad input,
+    RuntimeError when a list overflows.
     """
-    sil = jnp.asarray(check_silhouettes(rig, silhouettes))
+    check_silhouettes(rig, silhouettes)
     sizes = {k: v for k, v in (("max_partial", max_partial), ("max_boundary", max_boundary))
              if v is not None}
     p = plan(rig, grid, block=block, outside=outside, **sizes)
-    hull = _carve_jit(p, sil)
-    if bool(hull.overflow) and not sizes:
-        p = sized_for(p, [sil], headroom=1.0)
-        hull = _carve_jit(p, sil)
-    check_overflow(p, hull)
-    return np.asarray(_dense_jit(p, hull))
+    return dense_hull(p, silhouettes, grow=not sizes)
 
 
 def check_overflow(p: CarvePlan, hull: SparseHull) -> None:

@@ -103,7 +103,7 @@ def run(out: Path, *, motion: str = "dance_a", cameras: int = 8, train_frames: i
     mid = test_frames // 2
     sil = test.frame_silhouettes(mid)
     figures.silhouettes(sil, out / "silhouettes.png", f"test subject, frame {mid}")
-    hull = carve.visual_hull(test.rig, test.grid, sil)
+    hull = carve.dense_hull(base.plan, sil)     # the hull the trackers carve
     figures.hull_vs_refined(test.grid, test.refined_volume(mid), hull,
                             out / "hull_vs_refined.png")
     error_figure(results, out / "errors.png")

@@ -144,8 +144,8 @@ def test_torch_silhouettes_arrive_through_dlpack(rig, grid):
 
 
 def test_lists_sized_from_sample_frames_hold_a_large_hull(rig, grid):
-    """A hull that overflows small lists fits once the plan is sized from it; the result
-    then equals dense carving (the oracle)."""
+    """A hull that overflows small lists fits once the plan is sized from it, or grown
+    for it (`dense_hull`); the result then equals dense carving (the oracle)."""
     sil = analytic.silhouettes(rig, analytic.TWO_SPHERES + analytic.BOX)
     small = carve.plan(rig, grid, max_partial=64, max_boundary=64, max_coarse=64, max_tests=64)
     with pytest.raises(RuntimeError, match="max_partial"):
@@ -154,5 +154,9 @@ def test_lists_sized_from_sample_frames_hold_a_large_hull(rig, grid):
     assert sized.max_partial > 64 and sized.max_partial % 256 == 0
     hull = carve.carve(sized, jnp.asarray(sil))
     carve.check_overflow(sized, hull)
-    np.testing.assert_array_equal(np.asarray(carve.to_dense(sized, hull)),
-                                  carve.dense_visual_hull(rig, grid, sil))
+    dense = carve.dense_visual_hull(rig, grid, sil)
+    np.testing.assert_array_equal(np.asarray(carve.to_dense(sized, hull)), dense)
+    # dense_hull with the small plan grows its lists for the frame, or raises if told not to.
+    np.testing.assert_array_equal(carve.dense_hull(small, sil), dense)
+    with pytest.raises(RuntimeError, match="max_partial"):
+        carve.dense_hull(small, sil, grow=False)
