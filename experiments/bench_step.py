@@ -5,9 +5,13 @@ a test subject's silhouettes, 8 cameras at 1024x768, 10 mm voxels, 256 particles
 4 orientation candidates per azimuth bin; the same for the 4-camera subset, and for
 a batch of sequences stepped together with `jax.vmap`.
 
+The orientation is matched against the training descriptors and the training subject's
+hulls seen by each rig (`--orientation-templates training+hull`, as `jaxvh demo` and
+`jaxvh table1` do), or the training descriptors alone (`training`).
+
     python experiments/bench_step.py [--model FILE] [--inverse refined|rvm]
-        [--likelihood adaptive|fixed] [--repeats 30]
-        [--batch 4] [--json]
+        [--likelihood adaptive|fixed] [--orientation-templates training+hull|training]
+        [--repeats 30] [--batch 4] [--json]
 """
 
 from __future__ import annotations
@@ -21,15 +25,16 @@ import jax.numpy as jnp
 import numpy as np
 from common import median_seconds, report
 
-from jaxvh import carve, synth, tracker
+from jaxvh import carve, evaluate, synth, tracker
 from jaxvh import model as jmodel
 from jaxvh.cameras import FOUR_OF_EIGHT
 
 
 def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch, inverse,
-              likelihood):
+              likelihood, templates_from):
     tr = tracker.make_tracker(m, rig, grid, method=method, body_height=height,
-                              n_particles=particles, inverse=inverse, likelihood=likelihood)
+                              n_particles=particles, inverse=inverse, likelihood=likelihood,
+                              templates_from=templates_from)
     params = tracker.default_params()
     state = tracker.init(tr, params, jax.random.key(0), frames[0])
     sil = jnp.asarray(frames[1])
@@ -80,26 +85,28 @@ def main():
                     help="f^-1 (rvm: the paper's RVM alone)")
     ap.add_argument("--likelihood", default="adaptive", choices=tracker.LIKELIHOODS,
                     help="M4/M5's likelihood width (fixed: the paper's nu)")
+    ap.add_argument("--orientation-templates", default="training+hull",
+                    choices=("training+hull", "training"))
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
-    if args.model:
-        m = jmodel.load(args.model)
-    else:
-        train_seq = synth.generate("dance_a", "loose", 8, 300, subject=0, seed=0)
-        m, _ = jmodel.train(train_seq)
+    train_seq = synth.generate("dance_a", "loose", 8, 300, subject=0, seed=0)
+    m = jmodel.load(args.model) if args.model else jmodel.train(train_seq)[0]
+    hulls = args.orientation_templates == "training+hull"
     test = synth.generate("dance_a", "loose", 8, 16, subject=1, seed=0, progress=False)
     frames = [test.frame_silhouettes(t) for t in range(test.n_frames)]
     h = float(test.subject.height)
     r8 = bench_rig(m, test.rig, test.grid, frames, h, args.method, args.particles,
-                   args.repeats, args.batch, args.inverse, args.likelihood)
+                   args.repeats, args.batch, args.inverse, args.likelihood,
+                   train_seq if hulls else None)
     four = list(FOUR_OF_EIGHT)
     r4 = bench_rig(m, test.rig.subset(four), test.grid, [f[four] for f in frames], h,
-                   args.method, args.particles, args.repeats, 1, args.inverse, args.likelihood)
+                   args.method, args.particles, args.repeats, 1, args.inverse, args.likelihood,
+                   evaluate.camera_subset(train_seq, four) if hulls else None)
     result = {"device": str(jax.devices()[0]), "method": args.method, "inverse": args.inverse,
-              "likelihood": args.likelihood,
+              "likelihood": args.likelihood, "orientation_templates": args.orientation_templates,
               "particles": args.particles, "image": f"{test.rig.width}x{test.rig.height}",
               "grid_voxels": test.grid.n_voxels, "voxel_mm": test.grid.voxel_size * 1e3,
               "fps_8cam": r8["fps"], "fps_4cam": r4["fps"],
@@ -117,7 +124,7 @@ def main():
         rows += [(f"vmapped batch of {r8['batch']}: ms per step", r8["batch_step_ms"]),
                  ("  frames per second, all sequences", r8["batch_fps_total"])]
     report(f"bench_step on {result['device']}: {args.method} (f^-1 {args.inverse}, "
-           f"likelihood {args.likelihood}), "
+           f"likelihood {args.likelihood}, templates {args.orientation_templates}), "
            f"{args.particles} particles, "
            f"{result['image']}, {result['grid_voxels']} voxels of {result['voxel_mm']:.0f} mm",
            rows, result, args.json)

@@ -2,16 +2,21 @@
 
     python experiments/orientation_rival.py [--clips dance=dance_a,exercise=jump,walking=walk]
         [--first-subject 6] [--subjects 2] [--frames 150] [--seed 0] [--cameras 8,4]
-        [--decays 0.8,0.9,0.95] [--margins 0.01,0.02,0.03,0.05,0.1] [--out table1] [--json]
+        [--decays 0.8,0.9,0.95] [--margins 0.01,0.02,0.03,0.05,0.1]
+        [--orientation-templates training,training+hull] [--out table1] [--json]
 
 Every method's orientation comes from the training descriptors alone
 (`orientation="training"`), so it can be replayed without the particle filter: each
 frame's candidate scores are computed once (`tracker._training_scores` of the hull's
 descriptors), then `tracker._choose_orientation` is scanned over the frames for every
 (decay, margin) pair and for the window alone (no rival: a margin no evidence reaches).
+`--orientation-templates` replays each rule with each set of templates the candidates
+are matched against: the training descriptors (`training`), or those and the training
+subject's hulls seen by each rig (`training+hull`, `tracker.with_hull_templates`).
 Models come from OUT/models/ as `experiments/table1.py` caches them (trained there when
-missing). Prints per pair the mean heading error (degrees, against the mocap root's
-twist heading) over all tracks and the frames turned by more than 90 degrees.
+missing). Prints per templates and pair the mean heading error (degrees, against the
+mocap root's twist heading) over all tracks and the frames turned by more than 45 and
+90 degrees.
 """
 
 from __future__ import annotations
@@ -42,6 +47,8 @@ def parse_args(argv):
     ap.add_argument("--cameras", default="8,4")
     ap.add_argument("--decays", default="0.8,0.9,0.95")
     ap.add_argument("--margins", default="0.01,0.02,0.03,0.05,0.1")
+    ap.add_argument("--orientation-templates", default="training",
+                    help=f"comma-separated, of {', '.join(table1.TEMPLATES)}")
     ap.add_argument("--out", type=Path, default=Path("table1"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
@@ -49,6 +56,9 @@ def parse_args(argv):
     a.cameras = [int(c) for c in a.cameras.split(",") if c]
     a.decays = [float(x) for x in a.decays.split(",") if x]
     a.margins = [float(x) for x in a.margins.split(",") if x]
+    a.orientation_templates = [t for t in a.orientation_templates.split(",") if t]
+    if not a.orientation_templates or set(a.orientation_templates) - set(table1.TEMPLATES):
+        ap.error(f"--orientation-templates must name some of {', '.join(table1.TEMPLATES)}")
     if not all(0 <= d <= 1 for d in a.decays) or not all(m > 0 for m in a.margins):
         ap.error("--decays must lie in [0, 1] and --margins be positive")
     if a.subjects < 1 or a.first_subject < 1 or a.frames < 2:
@@ -80,49 +90,65 @@ def _replay(tr, decay, margin, scores, valid):
 
 def run(args) -> dict:
     pairs = [(None, None)] + [(d, m) for d in args.decays for m in args.margins]
-    errors = {pair: [] for pair in pairs}
+    rules = [(t, d, m) for t in args.orientation_templates for d, m in pairs]
+    errors = {rule: [] for rule in rules}
     tracks = []
     for motion, clip in args.clips.items():
         clothing = "tight" if motion in table1.TIGHT else "loose"
         m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
                                        args.seed)
         plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.cameras)
+        training = table1.studio_views(clip, clothing, args.train_frames, 0, args.seed,
+                                       args.cameras)
+        trackers = {}
+        for c in args.cameras:
+            tr = tracker.Tracker(m, plans[c], jnp.float32(m.body_height))
+            trackers["training", c] = tr
+            if "training+hull" in args.orientation_templates:
+                trackers["training+hull", c] = tracker.with_hull_templates(tr, training[c])
         subjects = range(args.first_subject, args.first_subject + args.subjects)
         for s in tqdm(subjects, desc=f"{motion} subjects"):
             views = table1.studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
             for c, seq in views.items():
-                tr = tracker.Tracker(m, plans[c], jnp.float32(seq.subject.height))
-                frames = [_scores(tr, jnp.asarray(seq.frame_silhouettes(t)))
-                          for t in range(seq.n_frames)]
-                scores = jnp.stack([f[0] for f in frames])
-                valid = jnp.stack([f[1] for f in frames])
                 tracks.append(f"{motion}/{c}/s{s}")
-                for d, mg in pairs:
-                    # No rival: a margin that no evidence reaches (scores are NCCs <= 1).
-                    decay, margin = (0.0, 1e9) if d is None else (d, mg)
-                    steps = _replay(tr, jnp.float32(decay), jnp.float32(margin), scores, valid)
-                    theta = np.asarray(steps) * (2 * np.pi / tr.n_candidates)
-                    errors[d, mg].append(evaluate.heading_error_deg(theta, seq.root_rotation))
+                for t in args.orientation_templates:
+                    tr = tracker.with_body_height(trackers[t, c], seq.subject.height)
+                    frames = [_scores(tr, jnp.asarray(seq.frame_silhouettes(f)))
+                              for f in range(seq.n_frames)]
+                    scores = jnp.stack([f[0] for f in frames])
+                    valid = jnp.stack([f[1] for f in frames])
+                    for d, mg in pairs:
+                        # No rival: a margin that no evidence reaches (scores are NCCs <= 1).
+                        decay, margin = (0.0, 1e9) if d is None else (d, mg)
+                        steps = _replay(tr, jnp.float32(decay), jnp.float32(margin), scores,
+                                        valid)
+                        theta = np.asarray(steps) * (2 * np.pi / tr.n_candidates)
+                        errors[t, d, mg].append(
+                            evaluate.heading_error_deg(theta, seq.root_rotation))
     name = lambda d, mg: "window alone" if d is None else f"decay {d}, margin {mg}"
     return {"config": {k: (str(v) if isinstance(v, Path) else v)
                        for k, v in vars(args).items()},
             "tracks": tracks,
-            "pairs": [{"rule": name(d, mg), "rival_decay": d, "rival_margin": mg,
-                       "mean_heading_error_deg": float(np.mean(np.concatenate(errors[d, mg]))),
-                       "frames_over_90_deg": int(sum((e > 90).sum() for e in errors[d, mg])),
-                       "per_track_mean_deg": [round(float(e.mean()), 3) for e in errors[d, mg]]}
-                      for d, mg in pairs]}
+            "pairs": [{"templates": t, "rule": name(d, mg), "rival_decay": d,
+                       "rival_margin": mg,
+                       "mean_heading_error_deg": float(np.mean(np.concatenate(errors[t, d, mg]))),
+                       "frames_over_45_deg": int(sum((e > 45).sum() for e in errors[t, d, mg])),
+                       "frames_over_90_deg": int(sum((e > 90).sum() for e in errors[t, d, mg])),
+                       "per_track_mean_deg": [round(float(e.mean()), 3)
+                                              for e in errors[t, d, mg]]}
+                      for t, d, mg in rules]}
 
 
 def main(argv=None) -> dict:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     result = run(args)
     base = result["pairs"][0]["per_track_mean_deg"]
-    print(f"{'rule':28s} {'mean heading err':>16s} {'frames > 90':>11s} {'tracks worse':>12s}")
+    print(f"{'templates':14s} {'rule':28s} {'mean heading err':>16s} {'frames > 45':>11s} "
+          f"{'frames > 90':>11s} {'tracks worse':>12s}")
     for p in result["pairs"]:
         worse = sum(a > b + 1e-6 for a, b in zip(p["per_track_mean_deg"], base))
-        print(f"{p['rule']:28s} {p['mean_heading_error_deg']:16.3f} "
-              f"{p['frames_over_90_deg']:11d} {worse:12d}")
+        print(f"{p['templates']:14s} {p['rule']:28s} {p['mean_heading_error_deg']:16.3f} "
+              f"{p['frames_over_45_deg']:11d} {p['frames_over_90_deg']:11d} {worse:12d}")
     if args.json:
         print(json.dumps(result))
     return result

@@ -70,6 +70,7 @@ PAPER_MOTIONS = ("dance", "exercise", "walking")
 # than 1e-6 of its gap: the penalty (8) alone.
 W_INPUT_CHOICES = (float(tracker.default_params().w_input), 1e6)
 TIGHT = ("exercise",)
+TEMPLATES = ("training", "training+hull")
 
 
 def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
@@ -151,6 +152,11 @@ def parse_args(argv):
     ap.add_argument("--dynamics-order", default="auto", type=model.dynamics_order,
                     help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
                          "or auto (default): the better fit of the two")
+    ap.add_argument("--orientation-templates", default="training+hull", choices=TEMPLATES,
+                    help="what every method's orientation is matched against: the training "
+                         "descriptors and the training subject's hulls seen by each rig "
+                         "(default; tracker.with_hull_templates), or the training "
+                         "descriptors alone (before 2026-12-23)")
     ap.add_argument("--diagnose-every", type=int, default=10,
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
@@ -352,13 +358,16 @@ def _mean_tree(trees):
 
 def track_tag(args, meth: str, model_digest: str, plan, p) -> str:
     """The cache tag of a track: what it depends on, the model file and the carving
-    lists' sizes, f^-1, the orientation's rival parameters, and for M4/M5 the
-    particles and the hyperparameters' values p (the detection methods use neither)."""
+    lists' sizes, f^-1, the orientation's rival parameters and templates (named only
+    when not the default, so the default's tags stay those of before), and for M4/M5
+    the particles and the hyperparameters' values p (the detection methods use
+    neither)."""
     values = {k: float(v) for k, v in p._asdict().items()}
     rival = [values["rival_decay"], values["rival_margin"]]
+    templates = [] if args.orientation_templates == "training" else [args.orientation_templates]
     return hashlib.sha1(json.dumps(
         [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS],
-         args.inverse, rival]
+         args.inverse, rival] + templates
         + ([values, args.particles, args.filter_seed, args.likelihood]
            if meth in ("M4", "M5") else []),
         sort_keys=True).encode()).hexdigest()[:8]
@@ -381,6 +390,10 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                                n_particles=args.particles, inverse=args.inverse,
                                likelihood=args.likelihood)
             for c in args.cameras}
+    if args.orientation_templates == "training+hull":
+        train_views = studio_views(clip, clothing, args.train_frames, 0, args.train_seed,
+                                   args.cameras)
+        base = {c: tracker.with_hull_templates(tr, train_views[c]) for c, tr in base.items()}
 
     def tag(c, s, meth, p):
         return (f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"

@@ -148,6 +148,10 @@ def track(
     seed: int = typer.Option(0, help="seed of the particle filter"),
     params: str = typer.Option("", help="tracker parameter overrides, e.g. "
                                         "process_noise=0.2,nu=0.07 (fast motions: see README)"),
+    templates_from: Path | None = typer.Option(
+        None, exists=True, dir_okay=False,
+        help="the training sequence (`jaxvh synth`, the same rig): the orientation also "
+             "matches its hulls at their true headings (README, Orientation templates)"),
     out: Path = typer.Option(Path("track.npz"), help="output: per-frame results (.npz)"),
 ) -> None:
     """Track a sequence: per-frame joint angles and orientation (and errors vs ground truth)."""
@@ -163,9 +167,13 @@ def track(
     except ValueError as err:
         raise typer.BadParameter(str(err), param_hint="--params") from None
     seq = studio.load(sequence)
+    template_seq = studio.load(templates_from) if templates_from else None
     if cameras:
         try:
             seq = evaluate.camera_subset(seq, evenly_spaced(seq.rig.n_cameras, cameras))
+            if template_seq is not None:
+                template_seq = evaluate.camera_subset(
+                    template_seq, evenly_spaced(template_seq.rig.n_cameras, cameras))
         except ValueError as err:
             raise typer.BadParameter(str(err), param_hint="--cameras") from None
     m = model.load(model_file)
@@ -176,7 +184,8 @@ def track(
         tr = tracker.make_tracker(m, seq.rig, seq.grid, method=method, n_particles=particles,
                                   inverse=inverse, likelihood=likelihood,
                                   max_gap=tracker.MAX_GAP if max_gap is None else max_gap,
-                                  sample_silhouettes=(seq.frame_silhouettes(t) for t in spread))
+                                  sample_silhouettes=(seq.frame_silhouettes(t) for t in spread),
+                                  templates_from=template_seq)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     if body_height <= 0:

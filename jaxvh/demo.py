@@ -1,8 +1,10 @@
 """`jaxvh demo`: the whole pipeline on one studio motion, with figures.
 
 Renders a training sequence (subject 0) and a test sequence (subject 1) of a motion in
-a skirt, trains a model on the first, tracks the second with M1-M5, prints a table of
-errors and frame rates, and writes figures and `result.json` to an output folder.
+a skirt, trains a model on the first, tracks the second with M1-M5 (the orientation
+matched against the training descriptors and the training subject's hulls seen by the
+test's cameras), prints a table of errors and frame rates, and writes figures and
+`result.json` to an output folder.
 """
 
 from __future__ import annotations
@@ -83,10 +85,16 @@ def run(out: Path, *, motion: str = "dance_a", cameras: int = 8, train_frames: i
                                    progress=progress)
     model.save(trained, out / "model.npz")
     test = synth.generate(motion, "loose", cameras, test_frames, 1, seed, progress=progress)
+    # The orientation's templates: the training descriptors and the training subject's
+    # hulls seen by the test's cameras (README, Orientation templates).
+    train_view = (train_seq if cameras == 8 else
+                  synth.generate(motion, "loose", cameras, train_frames, 0, seed,
+                                 progress=progress))
     params = tracker.default_params()
     first = [test.frame_silhouettes(t) for t in range(min(10, test_frames))]
     base = tracker.make_tracker(trained, test.rig, test.grid, body_height=test.subject.height,
-                                n_particles=particles, sample_silhouettes=first)
+                                n_particles=particles, sample_silhouettes=first,
+                                templates_from=train_view)
     results = {}
     for method in tracker.METHODS:
         results[method] = evaluate.run_sequence(tracker.with_method(base, method), params,
@@ -111,7 +119,8 @@ def run(out: Path, *, motion: str = "dance_a", cameras: int = 8, train_frames: i
                     out / "skeleton.png")
     result = {"motion": motion, "clothing": "loose", "cameras": cameras,
               "train_frames": train_frames, "test_frames": test_frames,
-              "particles": particles, "seed": seed, "training": summary, "methods": table,
+              "particles": particles, "seed": seed, "orientation_templates": "training+hull",
+              "training": summary, "methods": table,
               "device": str(jax.devices()[0])}
     (out / "result.json").write_text(json.dumps(result, indent=1))
     return result

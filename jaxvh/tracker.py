@@ -84,6 +84,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvh import carve, descriptor, gpdm, pca, rvm
+from jaxvh import model as model_lib
 from jaxvh.cameras import Rig
 from jaxvh.model import Model
 
@@ -104,7 +105,9 @@ class Tracker(eqx.Module):
     find theta-hat, one of ORIENTATIONS; inverse: how f^-1 is computed, one of
     INVERSES, see `inverse`; likelihood: M4/M5's likelihood width, one of
     LIKELIHOODS, see `likelihood_width`; max_gap: the unusable frames in a row that
-    the dynamics bridge before the track counts as lost)."""
+    the dynamics bridge before the track counts as lost; templates: (N, D) the
+    descriptors the orientation is matched against, None for the model's training
+    descriptors, see `with_hull_templates`)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -118,6 +121,7 @@ class Tracker(eqx.Module):
     orientation: str = eqx.field(static=True, default="training")
     inverse: str = eqx.field(static=True, default="refined")
     likelihood: str = eqx.field(static=True, default="adaptive")
+    templates: jax.Array | None = None
 
     @property
     def n_candidates(self) -> int:
@@ -256,12 +260,14 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
                  subdivisions: int = 4, window: int = 8, max_gap: int = MAX_GAP,
                  min_surface: int = 50,
                  orientation: str = "training", inverse: str = "refined",
-                 likelihood: str = "adaptive", sample_silhouettes=None,
+                 likelihood: str = "adaptive", sample_silhouettes=None, templates_from=None,
                  **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
     sample_silhouettes: frames (each (C, H, W) bool) to size the carving's fixed cell
-    lists from (`carve.sized_for`), for hulls larger than the defaults expect."""
+    lists from (`carve.sized_for`), for hulls larger than the defaults expect;
+    templates_from: the training subject seen by `rig` (a `jaxvh.synth.Sequence`), whose
+    hulls the orientation is matched against too (`with_hull_templates`)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if orientation not in ORIENTATIONS:
@@ -278,6 +284,8 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
     tracker = Tracker(model, p, jnp.float32(model.body_height), method, n_particles,
                       subdivisions, window, max_gap, min_surface, orientation, inverse,
                       likelihood)
+    if templates_from is not None:      # at the training subject's height, the model's
+        tracker = with_hull_templates(tracker, templates_from)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -294,6 +302,46 @@ def with_body_height(tracker: Tracker, body_height: float) -> Tracker:
     if not (np.isfinite(height) and 0.5 < height < 3.0):
         raise ValueError(f"body_height must be a person's height in metres, got {height}")
     return eqx.tree_at(lambda t: t.body_height, tracker, jnp.float32(height))
+
+
+def hull_templates(tracker: Tracker, sequence) -> np.ndarray:
+    """(N, D) descriptors of a sequence's visual hulls under the tracker's rig, each
+    at the candidate orientation nearest its true heading (within half a candidate's
+    step, `360 / n_candidates / 2` degrees), one per frame with a usable hull. The
+    sequence (a `jaxvh.synth.Sequence`, or anything with `root_rotation` (T, 3, 3)
+    and `frame_silhouettes(t)`) is the training subject seen by this rig, and the
+    tracker's body height is that subject's (the model's, `make_tracker`'s default)."""
+    rig, own = tracker.plan.rig, getattr(sequence, "rig", None)
+    if own is not None and not (
+            (own.n_cameras, own.width, own.height) == (rig.n_cameras, rig.width, rig.height)
+            and all(np.allclose(getattr(own, k), getattr(rig, k), atol=1e-6)
+                    for k in ("K", "R", "t", "dist"))):
+        raise ValueError("the sequence's rig is not the tracker's: hull templates must be "
+                         "seen by the cameras that track (the same subset of them)")
+    n = tracker.n_candidates
+    theta = -model_lib.heading(sequence.root_rotation)
+    steps = np.round(theta / (2 * np.pi / n)).astype(int) % n
+    out = []
+    for t, k in enumerate(steps):
+        sil = jnp.asarray(carve.check_silhouettes(rig, sequence.frame_silhouettes(t)))
+        V, valid, _ = _observe_jit(tracker, sil)
+        if bool(valid):
+            out.append(np.asarray(V[k]))
+    if not out:
+        raise ValueError("no frame of the sequence has a usable visual hull")
+    return np.stack(out)
+
+
+def with_hull_templates(tracker: Tracker, sequence) -> Tracker:
+    """The same tracker matching its orientation against the model's training
+    descriptors and the training subject's hulls seen by this rig
+    (`hull_templates(tracker, sequence)`). The training descriptors come from refined
+    volumes; with few cameras the phantom volumes of the hull can match them better
+    turned than at the true heading, and the rig's own hulls, which carry the same
+    phantom volumes, do not (README, *Orientation templates*)."""
+    hulls = jnp.asarray(hull_templates(tracker, sequence), jnp.float32)
+    train = jnp.asarray(tracker.model.train_descriptors, jnp.float32)
+    return dataclasses.replace(tracker, templates=jnp.concatenate([train, hulls]))
 
 
 def estimate_body_height(tracker: Tracker, silhouettes_frames) -> float:
@@ -335,9 +383,13 @@ def _observe(tracker: Tracker, silhouettes):
     return V, jnp.sum(count) >= tracker.min_surface, hull.overflow
 
 
+_observe_jit = eqx.filter_jit(_observe)
+
+
 def _training_scores(tracker: Tracker, V):
-    """Each candidate's best cross-correlation with a training descriptor; (T, D) -> (T,)."""
-    train = tracker.model.train_descriptors
+    """Each candidate's best cross-correlation with a training descriptor (or one of
+    `Tracker.templates`); (T, D) -> (T,)."""
+    train = tracker.model.train_descriptors if tracker.templates is None else tracker.templates
     return jnp.max(jax.vmap(lambda v: jax.vmap(lambda t: _ncc(v, t))(train))(V), axis=1)
 
 

@@ -56,3 +56,23 @@ def test_synth_reports_the_camera_count_in_words(tmp_path):
                                           "--frames", "1", "--out", str(tmp_path / f"{n}.npz")])
         assert result.exit_code == 0, result.output
         assert words in result.output
+
+
+@pytest.mark.slow
+def test_track_matches_the_orientation_to_a_training_sequence_seen_by_the_same_rig(
+        tmp_path, trained):
+    model.save(trained[1], tmp_path / "m.npz")
+    paths = {}
+    for name, cams, subject in (("test", 8, 1), ("train", 8, 0), ("train4", 4, 0)):
+        paths[name] = tmp_path / f"{name}.npz"
+        synth.save(synth.generate("walk", "loose", cams, 4, subject, progress=False),
+                   paths[name])
+    run = lambda *extra: CliRunner().invoke(app, [
+        "track", str(paths["test"]), "--model", str(tmp_path / "m.npz"), "--method", "M1",
+        "--out", str(tmp_path / "track.npz"), *extra])
+    other_rig = run("--templates-from", str(paths["train4"]))
+    assert other_rig.exit_code == 2
+    assert "rig is not the tracker's" in " ".join(other_rig.output.split())
+    ok = run("--templates-from", str(paths["train"]), "--cameras", "4")
+    assert ok.exit_code == 0, ok.output
+    assert "RMS joint-angle error" in ok.output

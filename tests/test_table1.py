@@ -43,15 +43,21 @@ def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
         table1.run(args)
     assert calls == [("walk", 0, 5, 40)]
 
-    # With the model and the plans given, the first rendering is validation subject 6
-    # of --seed (M5's w_input is chosen on it), or test subject 1 without M5.
+    # With the model and the plans given, the first rendering is the training subject
+    # of --train-seed, whose hulls the orientation templates take; with the training
+    # descriptors alone, validation subject 6 of --seed (M5's w_input is chosen on
+    # it), or test subject 1 without M5.
     _given_model_and_plans(monkeypatch)
-    for methods, subject in (("M1,M5", 6), ("M1,M4", 1)):
+    for extra, subject, seed, frames in (
+            (["--train-seed", "5"], 0, 5, 300),
+            (["--orientation-templates", "training"], 6, 3, args.frames),
+            (["--orientation-templates", "training", "--methods", "M1,M4"], 1, 3, args.frames)):
         calls.clear()
         with pytest.raises(_Rendered):
             table1.run(table1.parse_args(["--clips", "walking=walk", "--seed", "3",
-                                          "--methods", methods, "--out", str(tmp_path)]))
-        assert calls == [("walk", subject, 3, args.frames)]
+                                          "--methods", "M1,M5", "--out", str(tmp_path),
+                                          *extra]))
+        assert calls == [("walk", subject, seed, frames)]
 
 
 def _given_model_and_plans(monkeypatch):
@@ -94,7 +100,7 @@ def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkey
     monkeypatch.setattr(table1, "figure7", lambda *a: None)
     result = table1.run(table1.parse_args(
         ["--clips", "walking=walk", "--methods", "M4,M5", "--subjects", "2", "--frames", "4",
-         "--diagnose-every", "0", "--out", str(tmp_path)]))
+         "--diagnose-every", "0", "--orientation-templates", "training", "--out", str(tmp_path)]))
     chosen = result["w_input"]["walking"]
     assert chosen["8"]["chosen"] == 1e6 and chosen["4"]["chosen"] == pytest.approx(0.1)
     assert chosen["8"]["validation_rms_deg"] == pytest.approx({"0.1": 2.0, "1e+06": 1.75})

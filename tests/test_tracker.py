@@ -564,3 +564,44 @@ def test_a_gap_longer_than_max_gap_loses_the_track_and_a_good_frame_finds_it(tra
     lost_after = [missed > max_gap for missed in (1, 2, 3)]
     assert seen == [(1, lost_after[0], False), (2, lost_after[1], False),
                     (3, lost_after[2], False), (0, False, True)]
+
+
+def test_hull_templates_are_the_hulls_descriptors_at_the_true_heading(trained):
+    """Oracle: the descriptor of the dense reference hull (`carve.dense_visual_hull`,
+    `model.volume_descriptor`) at the candidate orientation nearest each frame's true
+    heading; an empty frame gives no template; with_hull_templates scores against
+    the training descriptors and those (numpy NCC)."""
+    import types
+
+    from jaxvh import carve
+    seq, m, _ = trained
+    tr = tracker.make_tracker(m, seq.rig, seq.grid, body_height=seq.subject.height)
+    frames = [0, 17, 33]
+    sil = lambda t: (np.zeros_like(seq.frame_silhouettes(0)) if t == 1
+                     else seq.frame_silhouettes(frames[t if t < 1 else t - 1]))
+    few = types.SimpleNamespace(root_rotation=seq.root_rotation[[0, 0, 17, 33]],
+                                frame_silhouettes=sil)
+    templates = tracker.hull_templates(tr, few)
+    assert templates.shape == (3, m.train_descriptors.shape[1])
+    step = 2 * np.pi / tr.n_candidates
+    for row, t in zip(templates, frames):
+        theta = -model.heading(seq.root_rotation[t:t + 1])[0]
+        hull = carve.dense_visual_hull(seq.rig, seq.grid, seq.frame_silhouettes(t))
+        expected = model.volume_descriptor(seq.grid, hull, float(seq.subject.height),
+                                           np.round(theta / step) * step)
+        # The fine histogram's shifts bin a voxel on a bin's edge either side (as
+        # test_descriptor's cloud test allows, 2e-3): a few bins move by a voxel's share.
+        off = np.abs(row - expected)
+        assert np.mean(off < 2e-3) > 0.97 and off.max() < 0.01, off.max()
+        assert tracker._ncc(jnp.asarray(row), jnp.asarray(expected, jnp.float32)) > 0.999
+
+    both = tracker.with_hull_templates(tr, few)
+    V, _, _ = tracker._observe(both, jnp.asarray(seq.frame_silhouettes(5)))
+    a = np.asarray(V, np.float64)
+    b = np.concatenate([np.asarray(m.train_descriptors, np.float64), templates])
+    ncc = (a @ b.T) / np.sqrt((a * a).sum(1)[:, None] * (b * b).sum(1)[None])
+    np.testing.assert_allclose(np.asarray(tracker._training_scores(both, V)), ncc.max(1),
+                               rtol=1e-5)
+    with pytest.raises(ValueError, match="no frame"):
+        tracker.hull_templates(tr, types.SimpleNamespace(
+            root_rotation=seq.root_rotation[:1], frame_silhouettes=lambda t: sil(1)))
