@@ -10,7 +10,8 @@ One frame of `step` (M5), silhouettes -> joint angles in one jitted function:
    per azimuth bin (one fine histogram, exact shifts), theta-hat within `window`
    candidates of the last orientation (over the full circle at the first frame and
    whenever the track was lost) maximising the normalised cross-correlation with the
-   nearest training descriptor (`orientation="training"`, the default, as M1-M3 do),
+   nearest training descriptor (`orientation="training"`, the default, as M1-M3 do;
+   given the training subject seen by this rig, also its hulls: `with_hull_templates`),
    or, the paper's step 3, its reliability-weighted mean over the f(x_i)
    (`orientation="particles"`; it drifts: see the README's Table 1 notes). Ours: the
    best candidate outside the window is a rival, and theta-hat jumps to it once its
@@ -76,6 +77,7 @@ find the orientation against the training descriptors.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import NamedTuple
 
 import equinox as eqx
@@ -307,7 +309,8 @@ def with_body_height(tracker: Tracker, body_height: float) -> Tracker:
 def hull_templates(tracker: Tracker, sequence) -> np.ndarray:
     """(N, D) descriptors of a sequence's visual hulls under the tracker's rig, each
     at the candidate orientation nearest its true heading (within half a candidate's
-    step, `360 / n_candidates / 2` degrees), one per frame with a usable hull. The
+    step, `360 / n_candidates / 2` degrees), one per frame with a usable hull that fits
+    the carving lists (a frame that overflows them is left out, with a warning). The
     sequence (a `jaxvh.synth.Sequence`, or anything with `root_rotation` (T, 3, 3)
     and `frame_silhouettes(t)`) is the training subject seen by this rig, and the
     tracker's body height is that subject's (the model's, `make_tracker`'s default)."""
@@ -321,12 +324,16 @@ def hull_templates(tracker: Tracker, sequence) -> np.ndarray:
     n = tracker.n_candidates
     theta = -model_lib.heading(sequence.root_rotation)
     steps = np.round(theta / (2 * np.pi / n)).astype(int) % n
-    out = []
+    out, overflowed = [], 0
     for t, k in enumerate(steps):
         sil = jnp.asarray(carve.check_silhouettes(rig, sequence.frame_silhouettes(t)))
-        V, valid, _ = _observe_jit(tracker, sil)
-        if bool(valid):
+        V, valid, overflow = _observe_jit(tracker, sil)
+        overflowed += bool(valid & overflow)
+        if bool(valid & ~overflow):
             out.append(np.asarray(V[k]))
+    if overflowed:
+        warnings.warn(f"{overflowed} frames of the template sequence overflowed the carving "
+                      "lists and give no template (size them on it too: carve.sized_for)")
     if not out:
         raise ValueError("no frame of the sequence has a usable visual hull")
     return np.stack(out)

@@ -605,3 +605,11 @@ def test_hull_templates_are_the_hulls_descriptors_at_the_true_heading(trained):
     with pytest.raises(ValueError, match="no frame"):
         tracker.hull_templates(tr, types.SimpleNamespace(
             root_rotation=seq.root_rotation[:1], frame_silhouettes=lambda t: sil(1)))
+    # A hull that overflows the carving lists gives no template, and says so.
+    short = tracker.make_tracker(m, seq.rig, seq.grid, max_partial=64, max_coarse=64)
+    with pytest.warns(UserWarning, match="1 frames of the template sequence overflowed"), \
+            pytest.raises(ValueError, match="no frame"):
+        tracker.hull_templates(short, types.SimpleNamespace(
+            root_rotation=seq.root_rotation[:1], frame_silhouettes=lambda t: sil(0)))
+    with pytest.raises(ValueError, match="rig is not the tracker's"):
+        tracker.hull_templates(tr, seq._replace(rig=seq.rig.subset([0, 2, 4, 6])))
