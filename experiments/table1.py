@@ -71,6 +71,9 @@ PAPER_MOTIONS = ("dance", "exercise", "walking")
 W_INPUT_CHOICES = (float(tracker.default_params().w_input), 1e6)
 TIGHT = ("exercise",)
 TEMPLATES = ("training", "training+hull")
+# Per-cell tables: the mean over the test subjects of their per-subject values.
+TABLES = ("rms_deg", "geodesic_deg", "heading_error_deg", "heading_error_median_deg") + tuple(
+    f"{limbs}_swapped_pct" for limbs, _ in evaluate.SWAP_HINGES) + ("rms_unswapped_deg",)
 
 
 def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
@@ -260,10 +263,19 @@ def sized_plans(clip: str, clothing: str, frames: int, seed: int, cameras: list[
             for c, v in views.items()}
 
 
+def _is_cached(path: Path) -> bool:
+    """Whether path holds a track with every per-frame array table1 reads (a track
+    cached before `evaluate.limbs_swapped` existed lacks it and is tracked again)."""
+    if not path.is_file():
+        return False
+    with np.load(path) as f:
+        return "limbs_swapped" in f.files
+
+
 def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
     """evaluate.run_sequence, cached in OUT/tracks/TAG.npz."""
     path = out / "tracks" / f"{tag}.npz"
-    if path.is_file():
+    if _is_cached(path):
         with np.load(path) as f:
             return {k: f[k] for k in f.files}
     res = evaluate.run_sequence(tr, params, key, seq)
@@ -344,9 +356,29 @@ def diagnose(m: model.Model, views: dict, plans: dict, every: int, how: str) -> 
     return out
 
 
+def _nanmean(values) -> float:
+    """The mean of the values that are not NaN; NaN when none is."""
+    v = np.asarray(values, np.float64)
+    v = v[~np.isnan(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
+def _share_pct(flags) -> float:
+    """Per-frame flags (T,) of 1.0, 0.0 or NaN (undecidable) -> the percentage of the
+    decidable frames flagged; NaN when none is decidable."""
+    return 100 * _nanmean(flags)
+
+
 def sequence_rms(track: dict) -> float:
     """RMS joint-angle error (degrees) over a track's frames, from its per-frame RMS."""
     return float(np.sqrt(np.mean(track["rms_deg"] ** 2)))
+
+
+def unswapped_rms(track: dict) -> float:
+    """RMS joint-angle error (degrees) over the frames with neither the legs nor the arms
+    swapped (`evaluate.limbs_swapped`); NaN when every frame has."""
+    keep = ~np.any(track["limbs_swapped"] == 1, axis=1)
+    return float(np.sqrt(np.mean(track["rms_deg"][keep] ** 2))) if keep.any() else float("nan")
 
 
 def _mean_tree(trees):
@@ -404,7 +436,7 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
         params)}, rendering the subject only when a track is not cached (or
         need_views); (tracks, views or None)."""
         views = None
-        if need_views or not all((out / "tracks" / f"{tag(c, s, meth, p)}.npz").is_file()
+        if need_views or not all(_is_cached(out / "tracks" / f"{tag(c, s, meth, p)}.npz")
                                  for c, meth, p in jobs.values()):
             views = studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
         key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
@@ -455,6 +487,9 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                 "geodesic_deg": float(res["geodesic_deg"].mean()),
                 "heading_error_deg": float(res["heading_error_deg"].mean()),
                 "heading_error_median_deg": float(np.median(res["heading_error_deg"])),
+                **{f"{limbs}_swapped_pct": _share_pct(res["limbs_swapped"][:, i])
+                   for i, (limbs, _) in enumerate(evaluate.SWAP_HINGES)},
+                "rms_unswapped_deg": unswapped_rms(res),
                 "valid": float(res["valid"].mean()), "overflow": int(res["overflow"].sum()),
                 "mean_ess": float(res["ess"].mean())})
             timing[str(c)][meth]["fps"].append(float(1 / np.median(res["step_s"][1:])))
@@ -464,10 +499,8 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                 d = diagnose(m, views, plans, args.diagnose_every, args.inverse)
                 diag_path.write_text(json.dumps(d))
             diags.append(json.loads(diag_path.read_text()))
-    for key_, table in (("rms_deg", "rms_deg"), ("geodesic_deg", "geodesic_deg"),
-                        ("heading_error_deg", "heading_error_deg"),
-                        ("heading_error_median_deg", "heading_error_median_deg")):
-        result[table][motion] = {c: {meth: float(np.mean([r[key_] for r in rows]))
+    for table in TABLES:
+        result[table][motion] = {c: {meth: _nanmean([r[table] for r in rows])
                                      for meth, rows in byc.items()}
                                  for c, byc in per.items()}
     result["per_subject"][motion] = per
@@ -497,8 +530,8 @@ def run(args) -> dict:
                          "body_height": "the test subject's (given)",
                          "clothing": {mo: "tight" if mo in TIGHT else "loose"
                                       for mo in args.clips}},
-              "paper": PAPER, "rms_deg": {}, "geodesic_deg": {}, "heading_error_deg": {},
-              "heading_error_median_deg": {}, "per_subject": {}, "diagnostics": {},
+              "paper": PAPER, **{table: {} for table in TABLES}, "per_subject": {},
+              "diagnostics": {},
               "training": {}, "carving_lists": {}, "w_input": {}, "timings": {}}
     traces = {}   # (motion, cams, subject, method) -> per-frame arrays, for the figures
     start_all = time.perf_counter()
@@ -588,6 +621,12 @@ def markdown(result: dict) -> str:
     lines += table("Mean geodesic joint-rotation error, degrees", result["geodesic_deg"])
     lines += table("Heading error vs the mocap root, degrees (mean)", result["heading_error_deg"])
     lines += table("Heading error, degrees (median)", result["heading_error_median_deg"])
+    for limbs, hinge in evaluate.SWAP_HINGES:
+        lines += table(f"Frames with the {limbs} swapped, % (`evaluate.limbs_swapped`: "
+                       f"of the frames whose true {hinge}s differ by 20 degrees or more)",
+                       result[f"{limbs}_swapped_pct"], fmt="{:.1f}")
+    lines += table("RMS joint-angle error over the frames with neither the legs nor the "
+                   "arms swapped, degrees", result["rms_unswapped_deg"])
     lines += ["## Paper's ordering per cell", ""]
     for cell, checks in result["ordering"].items():
         lines.append(f"- {cell}: " + ", ".join(f"{k} {'yes' if v else 'NO'}"

@@ -8,7 +8,10 @@ Metrics, on (T, 28) joint angles in degrees laid out as `jaxvh.synth.mocap.JOINT
 - `geodesic_deg`: the mean over frames and joints of the rotation angle between the
   estimated and the true local rotation (|difference| for a hinge);
 - `heading_error_deg`: the orientation estimate (heading = -theta) against the mocap
-  root's heading.
+  root's heading;
+- `limbs_swapped`: whether the estimate has the legs (arms) the wrong way round, its
+  left knee (elbow) where the true right one is and vice versa: silhouettes barely
+  tell left from right, and a loose garment hides the legs.
 
 `run_sequence` tracks one sequence frame by frame (`init` + a loop of `step_jit`,
 unpacking one frame at a time) and returns per-frame arrays; `camera_subset` gives the
@@ -94,6 +97,33 @@ def heading_error_deg(theta, root_rotation) -> np.ndarray:
     return np.degrees(np.abs(np.angle(np.exp(1j * diff))))
 
 
+SWAP_HINGES = (("legs", "knee"), ("arms", "elbow"))   # limb pairs of `limbs_swapped`
+
+
+def limbs_swapped(estimated, true, joint_names, min_gap_deg: float = 20.0) -> np.ndarray:
+    """(T, 2): per frame, for the legs and the arms (`SWAP_HINGES`), 1.0 where the
+    estimated right and left hinge angles (knees, elbows) lie nearer the true ones
+    exchanged than as they are (summed absolute differences), 0.0 where not, and NaN
+    where the true pair differ by less than `min_gap_deg` degrees (no side to swap);
+    from (T, J) angle arrays, degrees, laid out as `joint_names`."""
+    e, t = _pair(estimated, true)
+    names = list(joint_names)
+    if e.shape[1] != len(names):
+        raise ValueError(f"{e.shape[1]} angle columns for {len(names)} joint names")
+    cols = []
+    for _, hinge in SWAP_HINGES:
+        missing = [n for n in (f"right_{hinge}", f"left_{hinge}") if n not in names]
+        if missing:
+            raise ValueError(f"joint_names lack {missing} (limbs_swapped compares the "
+                             f"right and left {hinge}s)")
+        r, l = names.index(f"right_{hinge}"), names.index(f"left_{hinge}")
+        crossed = np.abs(e[:, r] - t[:, l]) + np.abs(e[:, l] - t[:, r])
+        straight = np.abs(e[:, r] - t[:, r]) + np.abs(e[:, l] - t[:, l])
+        cols.append(np.where(np.abs(t[:, r] - t[:, l]) >= min_gap_deg,
+                             (crossed < straight).astype(np.float64), np.nan))
+    return np.stack(cols, 1)
+
+
 def camera_subset(seq, indices=FOUR_OF_EIGHT):
     """The sequence seen by the cameras at `indices` only (default: the paper's 4 of
     the studio's 8), sharing the rendered silhouettes."""
@@ -109,7 +139,8 @@ def run_sequence(tracker, params, key, seq, progress: bool = True) -> dict:
     Returns per-frame numpy arrays: joint_angles (T, J) deg, latent (T, d), theta (T,)
     rad, valid, overflow (T,) bool, ess (T,), step_s (T,) s of wall time per step
     (frame 0: init + the first step, compilation included); and, when `seq` has
-    ground truth, rms_deg, geodesic_deg and heading_error_deg (T,) deg.
+    ground truth, rms_deg, geodesic_deg and heading_error_deg (T,) deg and
+    limbs_swapped (T, 2) (`limbs_swapped`).
     """
     T = seq.packed_silhouettes.shape[0]
     if seq.packed_silhouettes.shape[1] != tracker.plan.rig.n_cameras:
@@ -141,6 +172,8 @@ def run_sequence(tracker, params, key, seq, progress: bool = True) -> dict:
         out["geodesic_deg"] = geodesic_per_frame(out["joint_angles"], seq.joint_angles,
                                                  seq.joint_names)
         out["heading_error_deg"] = heading_error_deg(out["theta"], seq.root_rotation)
+        out["limbs_swapped"] = limbs_swapped(out["joint_angles"], seq.joint_angles,
+                                             seq.joint_names)
     return out
 
 

@@ -92,6 +92,28 @@ def test_camera_subset_matches_rendering_four_cameras():
     np.testing.assert_array_equal(sub.rig.t, four.rig.t)
 
 
+def test_limbs_swapped_flags_exchanged_knees_and_elbows():
+    names = list(mocap.JOINT_NAMES)
+    rk, lk, re, le = (names.index(n) for n in ("right_knee", "left_knee", "right_elbow",
+                                                "left_elbow"))
+    rng = np.random.default_rng(0)
+    true = rng.uniform(-60, 60, size=(6, len(names)))
+    true[:, rk], true[:, lk] = -10.0, -90.0            # the knees 80 degrees apart
+    true[:, re], true[:, le] = 40.0, 100.0             # the elbows 60 apart
+    true[5, le] = 50.0                                 # ... but 10 apart in frame 5
+    noise = rng.normal(0, 3, size=true.shape)
+    crossed = true.copy()
+    crossed[:3, [rk, lk]] = true[:3, [lk, rk]]         # legs swapped in frames 0-2
+    crossed[1:4, [re, le]] = true[1:4, [le, re]]       # arms in frames 1-3
+    got = evaluate.limbs_swapped(crossed + noise, true, names)
+    np.testing.assert_array_equal(got[:, 0], [1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(got[:5, 1], [0, 1, 1, 1, 0])
+    assert np.isnan(got[5, 1])                         # no side to swap
+    assert not np.any(evaluate.limbs_swapped(true + noise, true, names)[:5] == 1)
+    with pytest.raises(ValueError, match="right_knee"):
+        evaluate.limbs_swapped(true, true, [f"j{i}" for i in range(len(names))])
+
+
 @pytest.mark.slow
 def test_run_sequence_returns_per_frame_arrays():
     train = synth.generate("walk", "loose", 8, 30, subject=0, seed=0, progress=False)
@@ -106,6 +128,7 @@ def test_run_sequence_returns_per_frame_arrays():
     for k in ("theta", "valid", "ess", "overflow", "step_s", "rms_deg", "geodesic_deg",
               "heading_error_deg"):
         assert out[k].shape == (4,), k
+    assert out["limbs_swapped"].shape == (4, 2)
     assert np.all(np.isfinite(out["joint_angles"])) and out["valid"].all()
     np.testing.assert_allclose(np.sqrt(np.mean(out["rms_deg"] ** 2)),
                                evaluate.rms_deg(out["joint_angles"], seq.joint_angles))

@@ -89,7 +89,8 @@ def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkey
         frames = np.full(4, err)
         return {"rms_deg": frames, "geodesic_deg": frames, "heading_error_deg": frames,
                 "valid": np.ones(4), "overflow": np.zeros(4), "ess": frames,
-                "step_s": np.full(4, 0.01)}
+                "step_s": np.full(4, 0.01),
+                "limbs_swapped": np.array([[1, 0], [0, 0], [np.nan, 0], [0, np.nan]])}
 
     _given_model_and_plans(monkeypatch)
     monkeypatch.setattr(table1, "studio_views",
@@ -107,6 +108,17 @@ def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkey
     assert chosen["4"]["validation_rms_deg"] == pytest.approx({"0.1": 1.5, "1e+06": 2.5})
     assert sorted(set(used)) == [(4, "M4", 0.1), (4, "M5", 0.1), (8, "M4", 0.1), (8, "M5", 1e6)]
     assert "| walking/8 | 1e+06 | 0.1: 2.00, 1e+06: 1.75 |" in table1.markdown(result)
+    # Of the decidable frames, one in three with the legs swapped, none with the arms.
+    assert result["legs_swapped_pct"]["walking"]["4"]["M5"] == pytest.approx(100 / 3)
+    assert result["arms_swapped_pct"]["walking"]["8"]["M4"] == 0.0
+
+
+def test_unswapped_rms_leaves_out_the_frames_with_limbs_swapped():
+    track = {"rms_deg": np.array([30.0, 3.0, 40.0, 4.0]),
+             "limbs_swapped": np.array([[1, 0], [0, np.nan], [np.nan, 1], [0, 0]])}
+    assert table1.unswapped_rms(track) == pytest.approx(np.sqrt((9 + 16) / 2))
+    track["limbs_swapped"][:] = 1
+    assert np.isnan(table1.unswapped_rms(track))
 
 
 def test_validation_subjects_may_not_be_test_subjects(capsys):
