@@ -14,8 +14,8 @@ the training sequence (subject 0 of `--train-seed`, by default `--seed`;
 every test subject 1..S (of `--seed`) is rendered once with 8 cameras (the 4-camera
 setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`; a count that does not divide 8,
 e.g. `--cameras 6`, is rendered on its own ring) and tracked with every method and
-camera count (tracks cached in OUT/tracks/, so an interrupted run resumes; delete them
-to recompute). Errors are means over the
+camera count (tracks cached in OUT/tracks/ under a tag of their settings and of the
+jaxvh source, so an interrupted run resumes and changed code tracks again). Errors are means over the
 subjects of each sequence's RMS (and geodesic) error. Before the test subjects, M5
 tracks the validation subjects (6 and 7) with each of `--w-input-choices` (0.1 carves
 as (9), 1e6 leaves the penalty (8) alone), and per camera count the value of lowest
@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import json
 import time
@@ -52,6 +53,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm.auto import tqdm
 
+import jaxvh
 from jaxvh import carve, descriptor, evaluate, model, pca, rvm, synth, tracker
 from jaxvh.cameras import evenly_spaced
 from jaxvh.synth import mocap
@@ -388,18 +390,27 @@ def _mean_tree(trees):
     return float(np.mean(trees))
 
 
+@functools.cache
+def source_digest(root: Path = Path(jaxvh.__file__).parent) -> str:
+    """Digest of the Python sources under root (the jaxvh package): a track depends on
+    the code that made it as much as on its settings."""
+    h = hashlib.sha1()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:8]
+
+
 def track_tag(args, meth: str, model_digest: str, plan, p) -> str:
-    """The cache tag of a track: what it depends on, the model file and the carving
-    lists' sizes, f^-1, the orientation's rival parameters and templates (named only
-    when not the default, so the default's tags stay those of before), and for M4/M5
-    the particles and the hyperparameters' values p (the detection methods use
-    neither)."""
+    """The cache tag of a track: what it depends on, the jaxvh source, the model file
+    and the carving lists' sizes, f^-1, the orientation's rival parameters and
+    templates, and for M4/M5 the particles and the hyperparameters' values p (the
+    detection methods use neither)."""
     values = {k: float(v) for k, v in p._asdict().items()}
     rival = [values["rival_decay"], values["rival_margin"]]
-    templates = [] if args.orientation_templates == "training" else [args.orientation_templates]
     return hashlib.sha1(json.dumps(
-        [args.seed, args.frames, model_digest, [getattr(plan, k) for k in carve.LIST_FIELDS],
-         args.inverse, rival] + templates
+        [source_digest(), args.seed, args.frames, model_digest,
+         [getattr(plan, k) for k in carve.LIST_FIELDS], args.inverse, rival,
+         args.orientation_templates]
         + ([values, args.particles, args.filter_seed, args.likelihood]
            if meth in ("M4", "M5") else []),
         sort_keys=True).encode()).hexdigest()[:8]

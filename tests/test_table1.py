@@ -113,6 +113,18 @@ def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkey
     assert result["arms_swapped_pct"]["walking"]["8"]["M4"] == 0.0
 
 
+def test_source_digest_follows_the_sources(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("y = 2\n")
+    (tmp_path / "notes.txt").write_text("not source")
+    first = table1.source_digest.__wrapped__(tmp_path)
+    (tmp_path / "notes.txt").write_text("changed, still not source")
+    assert table1.source_digest.__wrapped__(tmp_path) == first
+    (tmp_path / "sub" / "b.py").write_text("y = 3\n")
+    assert table1.source_digest.__wrapped__(tmp_path) != first
+
+
 def test_unswapped_rms_leaves_out_the_frames_with_limbs_swapped():
     track = {"rms_deg": np.array([30.0, 3.0, 40.0, 4.0]),
              "limbs_swapped": np.array([[1, 0], [0, np.nan], [np.nan, 1], [0, 0]])}
