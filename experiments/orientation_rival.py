@@ -16,7 +16,7 @@ subject's hulls seen by each rig (`training+hull`, `tracker.with_hull_templates`
 Models come from OUT/models/ as `experiments/table1.py` caches them (trained there when
 missing). Prints per templates and pair the mean heading error (degrees, against the
 mocap root's twist heading) over all tracks and the frames turned by more than 45 and
-90 degrees.
+90 degrees, and the same per camera count.
 """
 
 from __future__ import annotations
@@ -126,14 +126,21 @@ def run(args) -> dict:
                         errors[t, d, mg].append(
                             evaluate.heading_error_deg(theta, seq.root_rotation))
     name = lambda d, mg: "window alone" if d is None else f"decay {d}, margin {mg}"
+    cameras_of = [int(track.split("/")[1]) for track in tracks]
+
+    def summary(errs):
+        return {"mean_heading_error_deg": float(np.mean(np.concatenate(errs))),
+                "frames_over_45_deg": int(sum((e > 45).sum() for e in errs)),
+                "frames_over_90_deg": int(sum((e > 90).sum() for e in errs))}
+
     return {"config": {k: (str(v) if isinstance(v, Path) else v)
                        for k, v in vars(args).items()},
             "tracks": tracks,
             "pairs": [{"templates": t, "rule": name(d, mg), "rival_decay": d,
-                       "rival_margin": mg,
-                       "mean_heading_error_deg": float(np.mean(np.concatenate(errors[t, d, mg]))),
-                       "frames_over_45_deg": int(sum((e > 45).sum() for e in errors[t, d, mg])),
-                       "frames_over_90_deg": int(sum((e > 90).sum() for e in errors[t, d, mg])),
+                       "rival_margin": mg, **summary(errors[t, d, mg]),
+                       "by_cameras": {str(c): summary([e for e, ce in zip(errors[t, d, mg],
+                                                                          cameras_of) if ce == c])
+                                      for c in args.cameras},
                        "per_track_mean_deg": [round(float(e.mean()), 3)
                                               for e in errors[t, d, mg]]}
                       for t, d, mg in rules]}
@@ -143,12 +150,14 @@ def main(argv=None) -> dict:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     result = run(args)
     base = result["pairs"][0]["per_track_mean_deg"]
-    print(f"{'templates':14s} {'rule':28s} {'mean heading err':>16s} {'frames > 45':>11s} "
-          f"{'frames > 90':>11s} {'tracks worse':>12s}")
+    print(f"{'templates':14s} {'rule':28s} {'cameras':>7s} {'mean heading err':>16s} "
+          f"{'frames > 45':>11s} {'frames > 90':>11s} {'tracks worse':>12s}")
     for p in result["pairs"]:
         worse = sum(a > b + 1e-6 for a, b in zip(p["per_track_mean_deg"], base))
-        print(f"{p['templates']:14s} {p['rule']:28s} {p['mean_heading_error_deg']:16.3f} "
-              f"{p['frames_over_45_deg']:11d} {p['frames_over_90_deg']:11d} {worse:12d}")
+        for c, row in [("all", p)] + list(p["by_cameras"].items()):
+            print(f"{p['templates']:14s} {p['rule']:28s} {c:>7s} "
+                  f"{row['mean_heading_error_deg']:16.3f} {row['frames_over_45_deg']:11d} "
+                  f"{row['frames_over_90_deg']:11d} {worse if c == 'all' else '':>12}")
     if args.json:
         print(json.dumps(result))
     return result
