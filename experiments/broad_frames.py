@@ -4,7 +4,7 @@ where M5's likelihood width nu_t is broad, against the rest.
     python experiments/broad_frames.py landed=DIR [variant=DIR ...] [--factor 4] [--json]
 
 Each DIR is a `jaxvh table1` output folder (its tracks/ hold one .npz per motion,
-clip, camera count, subject and method). For every (clip, cameras, subject) of the
+clip, camera count, subject and method: `table1.saved_tracks`, its test subjects). For every (clip, cameras, subject) of the
 first folder's M5 tracks, the broad frames are those whose nu_t exceeds `--factor`
 times its median over the sequence (the frames where the reliability of f^-1 of the
 hull drops and the carving acts, *Table 1 on the studio*); prints the mean per-frame
@@ -17,28 +17,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 from pathlib import Path
 
 import numpy as np
-
-_TRACK = re.compile(r"(?P<seq>.+-c\d+-s\d+)-(?P<method>M\d)-[0-9a-f]+\.npz")
-
-
-def _tracks(folder: Path) -> dict[str, dict[str, Path]]:
-    """{sequence: {method: path}} of a table1 folder's cached tracks (diagnostics
-    skipped); two tracks of one sequence and method (runs of two configurations in
-    one folder) are an error."""
-    found: dict[str, dict[str, Path]] = {}
-    for path in sorted((folder / "tracks").glob("*.npz")):
-        m = _TRACK.fullmatch(path.name)
-        if m:
-            methods = found.setdefault(m["seq"], {})
-            if m["method"] in methods:
-                raise ValueError(f"{folder}: two {m['method']} tracks of {m['seq']} "
-                                 f"({methods[m['method']].name}, {path.name})")
-            methods[m["method"]] = path
-    return found
+import table1
 
 
 def _mean(errors: np.ndarray) -> float | None:
@@ -48,7 +30,7 @@ def _mean(errors: np.ndarray) -> float | None:
 
 def broad_frames(folders: dict[str, Path], factor: float = 4.0) -> dict:
     """{sequence: {"frames": broad count, "NAME METHOD": [broad mean, rest mean]}}."""
-    tracks = {name: _tracks(folder) for name, folder in folders.items()}
+    tracks = {name: table1.saved_tracks(folder) for name, folder in folders.items()}
     first = next(iter(tracks.values()))
     result = {}
     for seq, methods in first.items():

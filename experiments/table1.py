@@ -40,6 +40,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import re
 import time
 from pathlib import Path
 
@@ -263,6 +264,32 @@ def sized_plans(clip: str, clothing: str, frames: int, seed: int, cameras: list[
     return {c: carve.sized_for(carve.plan(v.rig, grid),
                                (v.frame_silhouettes(t) for t in range(0, v.n_frames, 3)))
             for c, v in views.items()}
+
+
+_SAVED_TRACK = re.compile(r"(?P<seq>.+-c\d+-s(?P<subject>\d+))-(?P<method>M\d)-[0-9a-f]+\.npz")
+
+
+def saved_tracks(folder: Path) -> dict[str, dict[str, Path]]:
+    """{sequence: {method: path}} of the tracks an output folder caches (FOLDER/tracks/,
+    diagnostics skipped; a sequence is "motion-clip-clothing-cC-sS"), of its test
+    subjects alone where its table1.json names them (the validation subjects have one
+    M5 track per w_input); two tracks of one sequence and method (runs of two
+    configurations in one folder) are an error."""
+    subjects = None
+    if (folder / "table1.json").is_file():
+        cfg = json.loads((folder / "table1.json").read_text())["config"]
+        subjects = range(cfg["first_subject"], cfg["first_subject"] + cfg["subjects"])
+    found: dict[str, dict[str, Path]] = {}
+    for path in sorted((folder / "tracks").glob("*.npz")):
+        m = _SAVED_TRACK.fullmatch(path.name)
+        if not m or (subjects is not None and int(m["subject"]) not in subjects):
+            continue
+        methods = found.setdefault(m["seq"], {})
+        if m["method"] in methods:
+            raise ValueError(f"{folder}: two {m['method']} tracks of {m['seq']} "
+                             f"({methods[m['method']].name}, {path.name})")
+        methods[m["method"]] = path
+    return found
 
 
 def _is_cached(path: Path) -> bool:

@@ -37,3 +37,14 @@ def test_broad_frames_refuses_two_tracks_of_one_sequence_and_method(tmp_path):
               likelihood_width=np.full(4, 0.05), rms_deg=np.ones(4))
     with pytest.raises(ValueError, match="two M5 tracks of walking-walk-loose-c8-s7"):
         broad_frames.broad_frames({"x": tmp_path})
+
+
+def test_broad_frames_reads_the_test_subjects_a_table1_json_names(tmp_path):
+    """A table1 folder's validation subject 6 has one M5 track per w_input: with the
+    folder's table1.json naming subjects 1..2 they are left out, not an error."""
+    (tmp_path / "tracks").mkdir()
+    (tmp_path / "table1.json").write_text('{"config": {"first_subject": 1, "subjects": 2}}')
+    for name in ("walking-walk-loose-c8-s6-M5-0123abcd", "walking-walk-loose-c8-s6-M5-89abcdef",
+                 "walking-walk-loose-c8-s2-M5-0123abcd"):
+        _save(tmp_path, f"{name}.npz", likelihood_width=np.full(4, 0.05), rms_deg=np.ones(4))
+    assert list(broad_frames.broad_frames({"x": tmp_path})) == ["walking-walk-loose-c8-s2"]
