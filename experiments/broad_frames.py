@@ -4,12 +4,12 @@ where M5's likelihood width nu_t is broad, against the rest.
     python experiments/broad_frames.py landed=DIR [variant=DIR ...] [--factor 4] [--json]
 
 Each DIR is a `jaxvh table1` output folder (its tracks/ hold one .npz per motion,
-clip, camera count, subject and method: `table1.saved_tracks`, its test subjects). For every (clip, cameras, subject) of the
-first folder's M5 tracks, the broad frames are those whose nu_t exceeds `--factor`
-times its median over the sequence (the frames where the reliability of f^-1 of the
-hull drops and the carving acts, *Table 1 on the studio*); prints the mean per-frame
-RMS joint-angle error (degrees) of every method of every folder on those frames and
-on the rest. The first folder's frames are used for all, so methods compare on the
+clip, camera count, subject and method; `table1.saved_tracks` reads its test
+subjects'). For every (clip, cameras, subject) of the first folder's M5 tracks, the
+broad frames are those whose nu_t exceeds `--factor` times its median over the
+sequence (the frames where the reliability of f^-1 of the hull drops and the carving
+acts, *Table 1 on the studio*); prints the mean per-frame RMS joint-angle error
+(degrees) of every method of every folder on those frames and on the rest. The first folder's frames are used for all, so methods compare on the
 same frames.
 """
 

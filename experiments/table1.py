@@ -15,8 +15,8 @@ every test subject 1..S (of `--seed`) is rendered once with 8 cameras (the 4-cam
 setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`; a count that does not divide 8,
 e.g. `--cameras 6`, is rendered on its own ring) and tracked with every method and
 camera count (tracks cached in OUT/tracks/ under a tag of their settings and of the
-jaxvh source, so an interrupted run resumes and changed code tracks again). Errors are means over the
-subjects of each sequence's RMS (and geodesic) error. Before the test subjects, M5
+jaxvh source, so an interrupted run resumes and changed code tracks again). Errors are
+means over the subjects of each sequence's RMS (and geodesic) error. Before the test subjects, M5
 tracks the validation subjects (6 and 7) with each of `--w-input-choices` (0.1 carves
 as (9), 1e6 leaves the penalty (8) alone), and per camera count the value of lowest
 mean error tracks the test subjects.
@@ -292,19 +292,10 @@ def saved_tracks(folder: Path) -> dict[str, dict[str, Path]]:
     return found
 
 
-def _is_cached(path: Path) -> bool:
-    """Whether path holds a track with every per-frame array table1 reads (a track
-    cached before `evaluate.limbs_swapped` existed lacks it and is tracked again)."""
-    if not path.is_file():
-        return False
-    with np.load(path) as f:
-        return "limbs_swapped" in f.files
-
-
 def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
     """evaluate.run_sequence, cached in OUT/tracks/TAG.npz."""
     path = out / "tracks" / f"{tag}.npz"
-    if _is_cached(path):
+    if path.is_file():
         with np.load(path) as f:
             return {k: f[k] for k in f.files}
     res = evaluate.run_sequence(tr, params, key, seq)
@@ -474,7 +465,7 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
         params)}, rendering the subject only when a track is not cached (or
         need_views); (tracks, views or None)."""
         views = None
-        if need_views or not all(_is_cached(out / "tracks" / f"{tag(c, s, meth, p)}.npz")
+        if need_views or not all((out / "tracks" / f"{tag(c, s, meth, p)}.npz").is_file()
                                  for c, meth, p in jobs.values()):
             views = studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
         key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
