@@ -54,13 +54,7 @@ def main() -> None:
                     help="broad: nu_t above this many times its median")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     args = ap.parse_args()
-    folders = {}
-    for item in args.folders:
-        name, sep, folder = item.partition("=")
-        if not sep or not (Path(folder) / "tracks").is_dir():
-            raise SystemExit(f"expected NAME=DIR with DIR/tracks a folder, got {item!r}")
-        folders[name] = Path(folder)
-    result = broad_frames(folders, args.factor)
+    result = broad_frames(table1.output_folders(ap, args.folders), args.factor)
     if not result:
         raise SystemExit("no M5 tracks in the first folder")
     print("mean per-frame RMS error, degrees: broad frames / the rest")

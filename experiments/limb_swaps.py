@@ -42,14 +42,15 @@ def episodes(flags) -> list[tuple[int, int]]:
     return [(int(a), int(b - a)) for a, b in zip(edges[::2], edges[1::2])]
 
 
-def summary(folders: dict[str, Path], limbs: str = "legs") -> dict:
+def summary(tracks: dict[str, dict], limbs: str = "legs") -> dict:
     """{folder name: {cell: {method: {"swapped_pct", "episodes", "mean_episode_frames",
-    "longest_episode_frames"}}}} over each cell's test subjects."""
+    "longest_episode_frames"}}}} over each cell's test subjects, from {folder name:
+    `table1.saved_tracks(folder)`}."""
     column = LIMBS.index(limbs)
     out = {}
-    for name, folder in folders.items():
+    for name, found in tracks.items():
         cells: dict[str, dict[str, list]] = {}
-        for seq, methods in table1.saved_tracks(folder).items():
+        for seq, methods in found.items():
             cell = seq.rsplit("-s", 1)[0]
             for method, path in methods.items():
                 with np.load(path) as f:
@@ -62,20 +63,19 @@ def summary(folders: dict[str, Path], limbs: str = "legs") -> dict:
 
 def _row(flags: list[np.ndarray]) -> dict:
     runs = [n for f in flags for _, n in episodes(f)]
-    all_flags = np.concatenate(flags)
-    decidable = all_flags[~np.isnan(all_flags)]
-    return {"swapped_pct": round(100 * float(decidable.mean()), 2) if decidable.size else None,
+    pct = table1.share_pct(np.concatenate(flags))
+    return {"swapped_pct": None if np.isnan(pct) else round(pct, 2),
             "episodes": len(runs),
             "mean_episode_frames": round(float(np.mean(runs)), 2) if runs else None,
             "longest_episode_frames": max(runs, default=0)}
 
 
-def figure(folders: dict[str, Path], sequence: str | None, methods: list[str], limbs: str,
+def figure(tracks: dict[str, dict], sequence: str | None, methods: list[str], limbs: str,
            path: Path) -> str:
-    """Per folder that holds the sequence, its per-frame RMS error of `methods` with
-    their swapped frames beneath; saves a PNG at path and returns the sequence drawn."""
+    """Per folder that holds the sequence ({folder name: `table1.saved_tracks`}), its
+    per-frame RMS error of `methods` with their swapped frames beneath; saves a PNG at
+    path and returns the sequence drawn."""
     column = LIMBS.index(limbs)
-    tracks = {name: table1.saved_tracks(folder) for name, folder in folders.items()}
     sequence = sequence or next(iter(next(iter(tracks.values()))))
     tracks = {name: found for name, found in tracks.items() if sequence in found}
     if not tracks:
@@ -115,13 +115,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=Path("limb_swaps.png"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     args = ap.parse_args(argv)
-    folders = {}
-    for item in args.folders:
-        name, sep, folder = item.partition("=")
-        if not sep or not (Path(folder) / "tracks").is_dir():
-            ap.error(f"expected NAME=DIR with DIR/tracks a folder, got {item!r}")
-        folders[name] = Path(folder)
-    result = {"limbs": args.limbs, "cells": summary(folders, args.limbs)}
+    tracks = {name: table1.saved_tracks(folder)
+              for name, folder in table1.output_folders(ap, args.folders).items()}
+    result = {"limbs": args.limbs, "cells": summary(tracks, args.limbs)}
     print(f"{'folder':14s} {'cell':32s} {'method':6s} {'swapped %':>9s} {'episodes':>8s} "
           f"{'mean len':>8s} {'longest':>7s}")
     for name, cells in result["cells"].items():
@@ -132,7 +128,7 @@ def main(argv=None) -> dict:
                 print(f"{name:14s} {cell:32s} {method:6s} {pct:>9s} {r['episodes']:8d} "
                       f"{mean:>8s} {r['longest_episode_frames']:7d}")
     result["figure"] = {"path": str(args.out), "sequence": figure(
-        folders, args.sequence, [m for m in args.methods.split(",") if m], args.limbs,
+        tracks, args.sequence, [m for m in args.methods.split(",") if m], args.limbs,
         args.out)}
     print(f"figure of {result['figure']['sequence']} -> {args.out}")
     if args.json:

@@ -292,6 +292,18 @@ def saved_tracks(folder: Path) -> dict[str, dict[str, Path]]:
     return found
 
 
+def output_folders(ap: argparse.ArgumentParser, items: list[str]) -> dict[str, Path]:
+    """NAME=DIR arguments -> {NAME: DIR} of table1 output folders; a usage error
+    (ap.error) for an item that is not NAME=DIR with DIR/tracks a folder."""
+    folders = {}
+    for item in items:
+        name, sep, folder = item.partition("=")
+        if not sep or not (Path(folder) / "tracks").is_dir():
+            ap.error(f"expected NAME=DIR with DIR/tracks a folder, got {item!r}")
+        folders[name] = Path(folder)
+    return folders
+
+
 def track_cached(out: Path, tag: str, tr, params, key, seq) -> dict:
     """evaluate.run_sequence, cached in OUT/tracks/TAG.npz."""
     path = out / "tracks" / f"{tag}.npz"
@@ -383,7 +395,7 @@ def _nanmean(values) -> float:
     return float(v.mean()) if v.size else float("nan")
 
 
-def _share_pct(flags) -> float:
+def share_pct(flags) -> float:
     """Per-frame flags (T,) of 1.0, 0.0 or NaN (undecidable) -> the percentage of the
     decidable frames flagged; NaN when none is decidable."""
     return 100 * _nanmean(flags)
@@ -516,7 +528,7 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                 "geodesic_deg": float(res["geodesic_deg"].mean()),
                 "heading_error_deg": float(res["heading_error_deg"].mean()),
                 "heading_error_median_deg": float(np.median(res["heading_error_deg"])),
-                **{f"{limbs}_swapped_pct": _share_pct(res["limbs_swapped"][:, i])
+                **{f"{limbs}_swapped_pct": share_pct(res["limbs_swapped"][:, i])
                    for i, (limbs, _) in enumerate(evaluate.SWAP_HINGES)},
                 "rms_unswapped_deg": unswapped_rms(res),
                 "valid": float(res["valid"].mean()), "overflow": int(res["overflow"].sum()),

@@ -3,6 +3,7 @@ import json
 import limb_swaps  # experiments/, on the tests' path (pyproject.toml)
 import numpy as np
 import pytest
+import table1
 
 
 def test_episodes_are_the_runs_of_swapped_frames():
@@ -24,15 +25,16 @@ def test_summary_and_figure_of_a_table1_folder(tmp_path):
         for method in ("M3", "M5"):
             np.savez(tmp_path / "tracks" / f"walking-crawl-loose-c8-s{s}-{method}-0123abcd.npz",
                      rms_deg=np.arange(8.0), limbs_swapped=swapped)
-    got = limb_swaps.summary({"x": tmp_path})["x"]
+    tracks = {"x": table1.saved_tracks(tmp_path)}
+    got = limb_swaps.summary(tracks)["x"]
     assert list(got) == ["walking-crawl-loose-c8"]
     assert got["walking-crawl-loose-c8"]["M5"] == {
         "swapped_pct": round(100 * 5 / 15, 2), "episodes": 2, "mean_episode_frames": 2.5,
         "longest_episode_frames": 3}
-    arms = limb_swaps.summary({"x": tmp_path}, "arms")["x"]["walking-crawl-loose-c8"]["M3"]
+    arms = limb_swaps.summary(tracks, "arms")["x"]["walking-crawl-loose-c8"]["M3"]
     assert arms["swapped_pct"] == 0.0 and arms["episodes"] == 0
-    drawn = limb_swaps.figure({"x": tmp_path}, None, ["M3", "M5"], "legs", tmp_path / "f.png")
+    drawn = limb_swaps.figure(tracks, None, ["M3", "M5"], "legs", tmp_path / "f.png")
     assert drawn == "walking-crawl-loose-c8-s1" and (tmp_path / "f.png").stat().st_size > 0
     with pytest.raises(ValueError, match="no folder has tracks of walking-walk"):
-        limb_swaps.figure({"x": tmp_path}, "walking-walk-loose-c8-s1", ["M3"], "legs",
+        limb_swaps.figure(tracks, "walking-walk-loose-c8-s1", ["M3"], "legs",
                           tmp_path / "g.png")
