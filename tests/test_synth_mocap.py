@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from jaxvh.synth import mocap
+from jaxvh.synth import mocap, skeleton
 
 
 @pytest.mark.parametrize("name", mocap.available())
@@ -72,3 +72,38 @@ def test_non_wrapping_clip_plays_back():
     T = clip.duration
     a, b = mocap.sample(clip, [0.3 * T]), mocap.sample(clip, [1.7 * T])
     np.testing.assert_allclose(a.root_pos, b.root_pos, atol=1e-12)
+
+
+def _swap_sides(names):
+    """Index of each name's other side (itself for a joint on the midline)."""
+    def other(n):
+        return n.replace("right_", "left_") if n.startswith("right_") else n.replace(
+            "left_", "right_")
+    return [list(names).index(other(n)) for n in names]
+
+
+def _mirrored_pose(pose: mocap.Pose) -> mocap.Pose:
+    """The clip's pose reflected in its own frame (y up, right side towards +z) about
+    z = 0, built from quaternions: a rotation about (x, y, z) by alpha becomes one about
+    (-x, -y, z) by alpha, sides exchanged."""
+    reflect = lambda q: q * np.array([1.0, -1.0, -1.0, 1.0])
+    return mocap.Pose(pose.root_pos * np.array([1.0, 1.0, -1.0]), reflect(pose.root_rot),
+                      reflect(pose.rotations)[:, _swap_sides(mocap.SPHERICAL)],
+                      pose.hinges[:, _swap_sides(mocap.HINGES)])
+
+
+def test_mirror_angles_is_the_joint_angles_of_the_reflected_body():
+    """Oracle: the pose reflected through its quaternions, whose forward kinematics
+    (pybullet's, to 1e-5 m: test_skeleton) are the reflected joint positions with the
+    sides exchanged; its joint angles are mirror_angles of the clip's."""
+    pose = mocap.resample(mocap.load_clip("walk"), 20, phase=0.3)
+    mirrored = _mirrored_pose(pose)
+    body = skeleton.make_skeleton()
+    pos, _ = skeleton.forward_kinematics(body, pose)
+    pos_m, _ = skeleton.forward_kinematics(body, mirrored)
+    names = [j.name for j in skeleton.JOINTS]
+    np.testing.assert_allclose(np.asarray(pos_m)[:, _swap_sides(names)],
+                               np.asarray(pos) * np.array([1.0, -1.0, 1.0]), atol=1e-4)
+    got = mocap.mirror_angles(mocap.joint_angles(pose), mocap.JOINT_NAMES)
+    np.testing.assert_allclose(got, mocap.joint_angles(mirrored), atol=1e-6)
+    assert np.abs(got - mocap.joint_angles(pose)).max() > 10   # a walk is not its mirror

@@ -297,6 +297,22 @@ def joint_angles(pose: Pose) -> np.ndarray:
 
 
 
+def mirror_angles(angles, joint_names=JOINT_NAMES) -> np.ndarray:
+    """The mirror image of poses (..., J) degrees (laid out as `joint_names`) about the
+    body's sagittal plane: right and left joints exchanged, and each rotation vector's
+    x and z components negated (in z-up body axes, x forward and y left, reflecting y
+    turns a rotation vector (x, y, z) into (-x, y, -z)); hinge angles are kept."""
+    names = list(joint_names)
+    angles = np.asarray(angles, np.float64)
+    out = np.empty_like(angles)
+    for i, name in enumerate(names):
+        side, _, rest = name.partition("_")
+        other = {"right": f"left_{rest}", "left": f"right_{rest}"}.get(side, name)
+        sign = -1.0 if name.endswith(("_x", "_z")) else 1.0
+        out[..., i] = sign * angles[..., names.index(other)]
+    return out
+
+
 def local_rotations(angles):
     """Inverse of `joint_angles`: (T, 28) degrees -> rotations (T, 8, 4) wxyz and hinges
     (T, 4) rad, in the clip's frame and joint order (as `Pose` holds them)."""
