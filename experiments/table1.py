@@ -5,7 +5,7 @@
         [--filter-seed S] [--out table1]
         [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
         [--params process_noise=0.2,...] [--w-input-choices 0.1,1e6]
-        [--validation-subjects 6,7]
+        [--validation-subjects 6,7] [--mirror-mode on|off]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
@@ -163,6 +163,10 @@ def parse_args(argv):
                          "descriptors and the training subject's hulls seen by each rig "
                          "(default; tracker.with_hull_templates), or the training "
                          "descriptors alone (before 2026-12-23)")
+    ap.add_argument("--mirror-mode", default="on", choices=("on", "off"),
+                    help="M4/M5 weigh each particle by a second likelihood mode at the mirror "
+                         "image of f^-1 too (on, the default: tracker.with_mirror_mode), or "
+                         "not (off, every run before 2026-12-23 16:00)")
     ap.add_argument("--diagnose-every", type=int, default=10,
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
@@ -442,7 +446,8 @@ def track_tag(args, meth: str, model_digest: str, plan, p) -> str:
          [getattr(plan, k) for k in carve.LIST_FIELDS], args.inverse, rival,
          args.orientation_templates]
         + ([values, args.particles, args.filter_seed, args.likelihood]
-           if meth in ("M4", "M5") else []),
+           if meth in ("M4", "M5") else [])
+        + (["mirror mode"] if args.mirror_mode == "on" and meth in ("M4", "M5") else []),
         sort_keys=True).encode()).hexdigest()[:8]
 
 
@@ -467,6 +472,8 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
         train_views = studio_views(clip, clothing, args.train_frames, 0, args.train_seed,
                                    args.cameras)
         base = {c: tracker.with_hull_templates(tr, train_views[c]) for c, tr in base.items()}
+    if args.mirror_mode == "on":
+        base = {c: tracker.with_mirror_mode(tr) for c, tr in base.items()}
 
     def tag(c, s, meth, p):
         return (f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
@@ -562,7 +569,7 @@ def run(args) -> dict:
                          "train_seed": args.train_seed,
                          "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles, "inverse": args.inverse,
-                         "likelihood": args.likelihood,
+                         "likelihood": args.likelihood, "mirror_mode": args.mirror_mode,
                          "dynamics_order": args.dynamics_order,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
@@ -636,7 +643,9 @@ def markdown(result: dict) -> str:
              f"{cfg.get('train_seed', cfg['seed'])}), seed {cfg['seed']} (particle filters: "
              f"{cfg.get('filter_seed', cfg['seed'])}), "
              f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
-             f"width {cfg.get('likelihood', 'fixed')}, GPDM dynamics order "
+             f"width {cfg.get('likelihood', 'fixed')}"
+             f"{', mirror mode' if cfg.get('mirror_mode') in (True, 'on') else ''}, GPDM "
+             f"dynamics order "
              f"{cfg.get('dynamics_order', 1)}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
              + f"; tracker params {cfg['params']} (overrides: {cfg['param_overrides'] or 'none'}).",

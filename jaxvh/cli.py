@@ -152,6 +152,9 @@ def track(
         None, exists=True, dir_okay=False,
         help="the training sequence (`jaxvh synth`, the same rig): the orientation also "
              "matches its hulls at their true headings (README, Orientation templates)"),
+    mirror_mode: bool = typer.Option(
+        True, help="M4/M5: a second likelihood mode at the mirror image of f^-1 "
+                   "(README, Mirror mode)"),
     out: Path = typer.Option(Path("track.npz"), help="output: per-frame results (.npz)"),
 ) -> None:
     """Track a sequence: per-frame joint angles and orientation (and errors vs ground truth)."""
@@ -185,7 +188,7 @@ def track(
                                   inverse=inverse, likelihood=likelihood,
                                   max_gap=tracker.MAX_GAP if max_gap is None else max_gap,
                                   sample_silhouettes=(seq.frame_silhouettes(t) for t in spread),
-                                  templates_from=template_seq)
+                                  templates_from=template_seq, mirror_mode=mirror_mode)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     if body_height <= 0:

@@ -233,7 +233,7 @@ def sigma2_V(model: GPDM, x: jax.Array) -> jax.Array:
     return model.obs.variance(x)
 
 
-def _weighted_residual(model: GPDM, x: jax.Array, v: jax.Array) -> jax.Array:
+def weighted_residual(model: GPDM, x: jax.Array, v: jax.Array) -> jax.Array:
     """W (v - mu_V(x)), the residual that `invert` minimises; (d,), (D,) -> (D,)."""
     return jnp.exp(model.log_w) * (v - mu_V(model, x))
 
@@ -244,7 +244,7 @@ def invert(model: GPDM, v: jax.Array, x0: jax.Array, max_steps: int = 50) -> jax
     k): optimistix's Levenberg-Marquardt from x0 (its last iterate when max_steps run
     out; x0 should it not be finite); (D,), (d,) -> (d,)."""
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
-    sol = optx.least_squares(lambda x, target: _weighted_residual(model, x, target), solver,
+    sol = optx.least_squares(lambda x, target: weighted_residual(model, x, target), solver,
                              x0, args=v, max_steps=max_steps, throw=False)
     return jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, x0)
 
@@ -253,7 +253,7 @@ def residual_jacobian(model: GPDM, v: jax.Array, x: jax.Array):
     """The weighted residual r = W (v - mu_V(x)) (D,) of the descriptor v (D,) at the
     latent point x (d,), and its Jacobian J (D, d) in x, from one forward pass: (J, r)."""
     def residual(x):  # (residual, residual as aux): one pass gives both J and it
-        r = _weighted_residual(model, x, v)
+        r = weighted_residual(model, x, v)
         return r, r
 
     return jax.jacfwd(residual, has_aux=True)(x)

@@ -52,6 +52,11 @@ f^-1 when two consecutive detections agree and the cloud explains the hull far
 worse. With `detection_fraction = jump_probability = 0` it is the paper's filter
 (its weights in the marginal form).
 
+Ours, too (`with_mirror_mode`; `make_tracker`'s default): M4/M5's likelihood gets a
+second mode at the mirror image of f^-1 (the training pose nearest the mirrored pose),
+weighted by how well it explains the hull (`mirror_mode`): a silhouette barely tells
+left from right, and where the hull cannot, the dynamics decide.
+
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
 silhouettes, a subject out of view) is a missing observation: it adds no likelihood,
 draws no particle around f^-1 and keeps the orientation, and the dynamics carry the
@@ -89,6 +94,7 @@ from jaxvh import carve, descriptor, gpdm, pca, rvm
 from jaxvh import model as model_lib
 from jaxvh.cameras import Rig
 from jaxvh.model import Model
+from jaxvh.synth import mocap
 
 METHODS = ("M1", "M2", "M3", "M4", "M5")
 ORIENTATIONS = ("training", "particles")
@@ -109,7 +115,9 @@ class Tracker(eqx.Module):
     LIKELIHOODS, see `likelihood_width`; max_gap: the unusable frames in a row that
     the dynamics bridge before the track counts as lost; templates: (N, D) the
     descriptors the orientation is matched against, None for the model's training
-    descriptors, see `with_hull_templates`)."""
+    descriptors, see `with_hull_templates`; mirror_partners: (N, d) the latent point of
+    each training point's mirror-image pose, None for no mirror mode, see
+    `with_mirror_mode`)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -124,6 +132,7 @@ class Tracker(eqx.Module):
     inverse: str = eqx.field(static=True, default="refined")
     likelihood: str = eqx.field(static=True, default="adaptive")
     templates: jax.Array | None = None
+    mirror_partners: jax.Array | None = None
 
     @property
     def n_candidates(self) -> int:
@@ -263,13 +272,15 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
                  min_surface: int = 50,
                  orientation: str = "training", inverse: str = "refined",
                  likelihood: str = "adaptive", sample_silhouettes=None, templates_from=None,
-                 **plan_options) -> Tracker:
+                 mirror_mode: bool = True, **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
     sample_silhouettes: frames (each (C, H, W) bool) to size the carving's fixed cell
     lists from (`carve.sized_for`), for hulls larger than the defaults expect;
     templates_from: the training subject seen by `rig` (a `jaxvh.synth.Sequence`), whose
-    hulls the orientation is matched against too (`with_hull_templates`)."""
+    hulls the orientation is matched against too (`with_hull_templates`); mirror_mode
+    (default): M4/M5 weigh each particle by a second likelihood mode at the mirror image
+    of f^-1 too (`with_mirror_mode`; chosen on validation subjects, see the README)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if orientation not in ORIENTATIONS:
@@ -288,6 +299,8 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
                       likelihood)
     if templates_from is not None:      # at the training subject's height, the model's
         tracker = with_hull_templates(tracker, templates_from)
+    if mirror_mode:
+        tracker = with_mirror_mode(tracker)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -349,6 +362,37 @@ def with_hull_templates(tracker: Tracker, sequence) -> Tracker:
     hulls = jnp.asarray(hull_templates(tracker, sequence), jnp.float32)
     train = jnp.asarray(tracker.model.train_descriptors, jnp.float32)
     return dataclasses.replace(tracker, templates=jnp.concatenate([train, hulls]))
+
+
+def with_mirror_mode(tracker: Tracker) -> Tracker:
+    """The same tracker with the mirror mode (`mirror_mode`): each training latent point
+    paired with the training point whose pose (`pose_from_latent`) lies nearest its
+    mirror image (`jaxvh.synth.mocap.mirror_angles`, RMS over the joint angles)."""
+    m = tracker.model
+    X = jnp.asarray(m.train_latent, jnp.float32)
+    poses = np.asarray(jax.vmap(lambda x: pose_from_latent(m, x))(X), np.float64)
+    mirrored = mocap.mirror_angles(poses, m.joint_names)
+    partner = np.argmin(np.mean((mirrored[:, None] - poses[None]) ** 2, -1), axis=1)
+    return dataclasses.replace(tracker, mirror_partners=X[partner])
+
+
+def mirror_mode(tracker: Tracker, params: TrackerParams, v, x_in):
+    """The second likelihood mode of M4/M5 at the mirror image of f^-1(v) = x_in (d,):
+    (b (d,), log weight ()). b is the mirror partner of x_in's nearest training point
+    (`with_mirror_mode`) plus x_in's offset from that point. Its weight beside x_in is
+    the observation model's evidence at the scale of the adaptive width,
+    exp(-(r_b - r_a) / (2 nu_scale s^2)) with r = |W (v - mu_V(.))|^2 and s^2 = r_a /
+    (D - d) (the quadratic expansion of r about x_in that `likelihood_width` rests
+    on), at most 1: where the hull tells a pose from its mirror image the mode
+    vanishes, where it does not the dynamics decide between them."""
+    g = tracker.model.gpdm
+    X = tracker.model.train_latent
+    near = jnp.argmin(jnp.sum((X - x_in) ** 2, 1))
+    b = tracker.mirror_partners[near] + (x_in - X[near])
+    r_a, r_b = (jnp.sum(gpdm.weighted_residual(g, x, v) ** 2) for x in (x_in, b))
+    D, d = v.shape[0], x_in.shape[0]
+    log_w = -(r_b - r_a) * (D - d) / (2 * params.nu_scale * r_a + 1e-30)
+    return b, jnp.minimum(jnp.where(jnp.isfinite(log_w), log_w, -jnp.inf), 0.0)
 
 
 def estimate_body_height(tracker: Tracker, silhouettes_frames) -> float:
@@ -562,24 +606,33 @@ def visual_hull_constraint(v, f, c, c_in, penalty_const):
 
 
 def log_likelihood(model: Model, params: TrackerParams, method: str, v, x_rvm, x_in, nu,
-                   particles):
+                   particles, mirror=None):
     """log of (6) up to a constant, (P,), of particles (P, d) given the hull's descriptor
     v (D,), the RVM's f^-1 of it x_rvm (d,), f^-1 of it x_in (d,) and the width nu ().
 
     M4: -|x_in - x_i|^2 / nu + log c(x_i). M5: x_in replaced by f^-1 of each particle's
     carved descriptor (9) (the RVM's, shifted by what the refinement moved x_in; no
-    shift with inverse="rvm"), and - log P_i (8)."""
+    shift with inverse="rvm"), and - log P_i (8). mirror: (b (d,), log weight ()) of
+    `mirror_mode`, or None; with it the Gaussian term is the mixture of the one at
+    x_in (x^theta_i) and, with that weight, the same at b (x^theta_i + b - x_in)."""
     if method not in ("M4", "M5"):
         raise ValueError(f"only M4 and M5 weigh particles, got method {method!r}")
     f, c = particle_descriptors(model, particles, params.w_particle)
+
+    def fit(x_theta):   # -|x^theta_i - x_i|^2 / nu, with the mirror mode when given
+        near = -jnp.sum((x_theta - particles) ** 2, 1) / nu
+        if mirror is None:
+            return near
+        b, log_w = mirror
+        return jnp.logaddexp(near, log_w - jnp.sum((x_theta + (b - x_in) - particles) ** 2,
+                                                   1) / nu)
+
     if method == "M4":
-        return -jnp.sum((x_in - particles) ** 2, 1) / nu + jnp.log(c + 1e-30)
+        return fit(x_in) + jnp.log(c + 1e-30)
     v_carved, penalty = visual_hull_constraint(v, f, c, reliability(model, x_in, params.w_input),
                                                params.penalty_const)
     x_carved, _ = jax.vmap(lambda u: rvm.predict(model.inverse_map, u))(v_carved)
-    x_theta = x_carved + (x_in - x_rvm)
-    return (-jnp.sum((x_theta - particles) ** 2, 1) / nu + jnp.log(c + 1e-30)
-            - jnp.log(penalty))
+    return fit(x_carved + (x_in - x_rvm)) + jnp.log(c + 1e-30) - jnp.log(penalty)
 
 
 def propose(model: Model, params: TrackerParams, state: TrackerState, key, x_in, valid):
@@ -647,7 +700,10 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     if tracker.method in ("M4", "M5"):
         nu = likelihood_width(tracker, params, v, x_in)
         particles, history, log_ratio = propose(model, params, state, k_seed, x_in, valid)
-        loglik = log_likelihood(model, params, tracker.method, v, x_rvm, x_in, nu, particles)
+        mirror = (None if tracker.mirror_partners is None
+                  else mirror_mode(tracker, params, v, x_in))
+        loglik = log_likelihood(model, params, tracker.method, v, x_rvm, x_in, nu, particles,
+                                mirror)
         log_w = log_ratio + jnp.where(valid, loglik, 0.0)
         log_w = log_w - jax.scipy.special.logsumexp(log_w)
         weights = jnp.exp(log_w)

@@ -613,3 +613,70 @@ def test_hull_templates_are_the_hulls_descriptors_at_the_true_heading(trained):
             root_rotation=seq.root_rotation[:1], frame_silhouettes=lambda t: sil(0)))
     with pytest.raises(ValueError, match="rig is not the tracker's"):
         tracker.hull_templates(tr, seq._replace(rig=seq.rig.subset([0, 2, 4, 6])))
+
+
+def test_mirror_partners_pair_each_training_pose_with_its_mirror_image(trained):
+    """Oracle: the training subject's mocap angles, mirrored (`mocap.mirror_angles`,
+    checked against the reflected body's forward kinematics) and matched to the nearest
+    mocap frame; the tracker pairs from the model's reconstructed poses instead."""
+    seq, m, _ = trained
+    tr = tracker.with_mirror_mode(tracker.make_tracker(m, seq.rig, seq.grid))
+    X = np.asarray(m.train_latent)
+    got = np.argmin(np.sum((np.asarray(tr.mirror_partners)[:, None] - X[None]) ** 2, -1), 1)
+    A = np.asarray(seq.joint_angles, np.float64)
+    mirrored = synth.mocap.mirror_angles(A, seq.joint_names)
+    want = np.argmin(np.mean((mirrored[:, None] - A[None]) ** 2, -1), 1)
+    assert np.mean(np.abs(got - want) <= 1) > 0.8
+    gap = lambda k: np.sqrt(np.mean((mirrored - A[k]) ** 2, 1))   # from the mirrored pose
+    assert np.median(gap(got)) < np.median(gap(np.arange(len(A)))) / 2
+
+
+def test_mirror_mode_likelihood_is_the_mixture_of_both_modes(trained):
+    """log_likelihood with the mirror mode is, by numpy, logaddexp of the Gaussian term at
+    f^-1 and the weighted one at b (M4; M5 without carving: the same less log P_i), and
+    the mode's weight is the residuals' evidence at the adaptive width's scale."""
+    seq, m, _ = trained
+    tr = tracker.with_mirror_mode(tracker.make_tracker(m, seq.rig, seq.grid))
+    rng = np.random.default_rng(4)
+    particles = jnp.asarray(np.asarray(m.train_latent)[::6]
+                            + 0.05 * rng.standard_normal((10, m.latent_dim)), jnp.float32)
+    v = jnp.asarray(m.train_descriptors[20]) * 0.98
+    x_rvm, _ = rvm.predict(m.inverse_map, v)
+    x_in = tracker.inverse(m, v)
+    params = tracker.default_params()._replace(w_input=jnp.float32(1e6))
+    b, log_w = tracker.mirror_mode(tr, params, v, x_in)
+    W = np.exp(np.asarray(m.gpdm.log_w))
+    r = lambda x: np.sum((W * (np.asarray(v) - np.asarray(gpdm.mu_V(m.gpdm, x)))) ** 2)
+    D, d = v.shape[0], m.latent_dim
+    want = min(-(r(b) - r(x_in)) * (D - d) / (2 * 15.0 * r(x_in)), 0.0)
+    np.testing.assert_allclose(log_w, want, rtol=1e-3, atol=1e-3)
+    X = np.asarray(m.train_latent)
+    near = np.argmin(np.sum((X - np.asarray(x_in)) ** 2, 1))
+    np.testing.assert_allclose(b, np.asarray(tr.mirror_partners)[near] + np.asarray(x_in)
+                               - X[near], atol=1e-6)
+    nu = jnp.float32(0.05)
+    c = np.exp(-np.asarray(jax.vmap(lambda x: gpdm.sigma2_V(m.gpdm, x))(particles)))
+    sq = lambda x: np.sum((np.asarray(x) - np.asarray(particles)) ** 2, 1)
+    for log_weight in (log_w, jnp.float32(-0.5)):   # the hull's own weight and a strong one
+        m4, m5, m5_alone = (np.asarray(tracker.log_likelihood(
+            m, params, meth, v, x_rvm, x_in, nu, particles, mirror))
+            for meth, mirror in (("M4", (b, log_weight)), ("M5", (b, log_weight)),
+                                 ("M5", None)))
+        mixture = np.logaddexp(-sq(x_in) / 0.05, float(log_weight) - sq(b) / 0.05)
+        np.testing.assert_allclose(m4, mixture + np.log(c), rtol=1e-4, atol=1e-3)
+        log_penalty = m5_alone - (-sq(x_in) / 0.05 + np.log(c))
+        np.testing.assert_allclose(m5, m4 + log_penalty, rtol=1e-4, atol=1e-3)
+    assert np.abs(m4 - (-sq(x_in) / 0.05 + np.log(c))).max() > 0.1   # the mode matters
+
+
+def test_mirror_mode_tracks_without_nan_and_differs(trained, test_seq):
+    _, m, _ = trained
+    frames = [test_seq.frame_silhouettes(t) for t in range(test_seq.n_frames)]
+    est = {}
+    for mirror in (False, True):
+        tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                                  body_height=test_seq.subject.height, n_particles=64,
+                                  mirror_mode=mirror)
+        est[mirror] = _run(tr, tracker.default_params(), test_seq, frames)
+    assert np.all(np.isfinite(est[True].joint_angles)) and est[True].valid.all()
+    assert np.abs(est[True].joint_angles - est[False].joint_angles).max() > 1e-3
