@@ -65,6 +65,8 @@ def _given_model_and_plans(monkeypatch):
     monkeypatch.setattr(table1, "trained_model",
                         lambda *a: (SimpleNamespace(body_height=1.7), {}, "digest"))
     monkeypatch.setattr(table1, "sized_plans", lambda *a: {8: plan, 4: plan})
+    # The stand-in model has no training poses to pair with their mirror images.
+    monkeypatch.setattr(table1.tracker, "with_mirror_mode", lambda tr: tr)
 
 
 def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkeypatch):
