@@ -379,18 +379,24 @@ def test_visual_hull_constraint_carves_and_penalises_as_equations_8_and_9():
         np.testing.assert_allclose(penalty, [0.05 + 0.1], rtol=1e-6)
 
 
+def _likelihood_inputs(m, frame: int, scale: float, seed: int):
+    """Ten particles near training latents, a training descriptor scaled by `scale`,
+    its RVM and refined f^-1, and the default params without carving (w_input 1e6)."""
+    rng = np.random.default_rng(seed)
+    particles = jnp.asarray(np.asarray(m.train_latent)[::6]
+                            + 0.05 * rng.standard_normal((10, m.latent_dim)), jnp.float32)
+    v = jnp.asarray(m.train_descriptors[frame]) * scale
+    x_rvm, _ = rvm.predict(m.inverse_map, v)
+    params = tracker.default_params()._replace(w_input=jnp.float32(1e6))
+    return particles, v, x_rvm, tracker.inverse(m, v), params
+
+
 def test_m5_likelihood_without_carving_is_m4s_less_the_log_penalty(trained):
     # w_input = 1e6 pins c(f^-1(v)) to 1 - 1e-6: the carving moves nothing, so (6)
     # of M5 is M4's minus log P_i, with P_i of (8) summed here by numpy over the
     # radius bins of each particle's f(x_i).
     _, m, _ = trained
-    rng = np.random.default_rng(3)
-    particles = jnp.asarray(np.asarray(m.train_latent)[::6]
-                            + 0.05 * rng.standard_normal((10, m.latent_dim)), jnp.float32)
-    v = jnp.asarray(m.train_descriptors[7]) * 0.97
-    x_rvm, _ = rvm.predict(m.inverse_map, v)
-    x_in = tracker.inverse(m, v)
-    params = tracker.default_params()._replace(w_input=jnp.float32(1e6))
+    particles, v, x_rvm, x_in, params = _likelihood_inputs(m, 7, 0.97, 3)
     nu = jnp.float32(0.05)
     m4, m5 = (np.asarray(tracker.log_likelihood(m, params, meth, v, x_rvm, x_in, nu, particles))
               for meth in ("M4", "M5"))
@@ -620,7 +626,7 @@ def test_mirror_partners_pair_each_training_pose_with_its_mirror_image(trained):
     checked against the reflected body's forward kinematics) and matched to the nearest
     mocap frame; the tracker pairs from the model's reconstructed poses instead."""
     seq, m, _ = trained
-    tr = tracker.with_mirror_mode(tracker.make_tracker(m, seq.rig, seq.grid))
+    tr = tracker.make_tracker(m, seq.rig, seq.grid, mirror_mode=True)
     X = np.asarray(m.train_latent)
     got = np.argmin(np.sum((np.asarray(tr.mirror_partners)[:, None] - X[None]) ** 2, -1), 1)
     A = np.asarray(seq.joint_angles, np.float64)
@@ -636,14 +642,8 @@ def test_mirror_mode_likelihood_is_the_mixture_of_both_modes(trained):
     f^-1 and the weighted one at b (M4; M5 without carving: the same less log P_i), and
     the mode's weight is the residuals' evidence at the adaptive width's scale."""
     seq, m, _ = trained
-    tr = tracker.with_mirror_mode(tracker.make_tracker(m, seq.rig, seq.grid))
-    rng = np.random.default_rng(4)
-    particles = jnp.asarray(np.asarray(m.train_latent)[::6]
-                            + 0.05 * rng.standard_normal((10, m.latent_dim)), jnp.float32)
-    v = jnp.asarray(m.train_descriptors[20]) * 0.98
-    x_rvm, _ = rvm.predict(m.inverse_map, v)
-    x_in = tracker.inverse(m, v)
-    params = tracker.default_params()._replace(w_input=jnp.float32(1e6))
+    tr = tracker.make_tracker(m, seq.rig, seq.grid, mirror_mode=True)
+    particles, v, x_rvm, x_in, params = _likelihood_inputs(m, 20, 0.98, 4)
     b, log_w = tracker.mirror_mode(tr, params, v, x_in)
     W = np.exp(np.asarray(m.gpdm.log_w))
     r = lambda x: np.sum((W * (np.asarray(v) - np.asarray(gpdm.mu_V(m.gpdm, x)))) ** 2)
