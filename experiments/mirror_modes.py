@@ -70,7 +70,7 @@ def _frame(tr: tracker.Tracker, silhouettes, k, a, b_pose):
     V, _, _ = tracker._observe(tr, silhouettes)
     v = V[k]
     b_desc = tracker.inverse(m, mirror_descriptor(v, m.config.descriptor), tr.inverse)
-    r = lambda x: jnp.sum(gpdm.residual_jacobian(m.gpdm, v, x)[1] ** 2)
+    r = lambda x: jnp.sum(gpdm.weighted_residual(m.gpdm, x, v) ** 2)
     return (b_desc, r(a), r(b_desc), r(b_pose), tracker.pose_from_latent(m, b_desc),
             tracker.pose_from_latent(m, b_pose))
 
