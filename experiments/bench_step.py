@@ -11,6 +11,7 @@ hulls seen by each rig (`--orientation-templates training+hull`, as `jaxvh demo`
 
     python experiments/bench_step.py [--model FILE] [--inverse refined|rvm]
         [--likelihood adaptive|fixed] [--orientation-templates training+hull|training]
+        [--mirror-mode on|off]
         [--repeats 30] [--batch 4] [--json]
 """
 
@@ -30,11 +31,10 @@ from jaxvh import model as jmodel
 from jaxvh.cameras import FOUR_OF_EIGHT
 
 
-def bench_rig(m, rig, grid, frames, height, method, particles, repeats, batch, inverse,
-              likelihood, templates_from):
-    tr = tracker.make_tracker(m, rig, grid, method=method, body_height=height,
-                              n_particles=particles, inverse=inverse, likelihood=likelihood,
-                              templates_from=templates_from)
+def bench_rig(m, rig, grid, frames, height, options, repeats, batch, templates_from):
+    """The step's timings on one rig; options are `make_tracker`'s keyword arguments."""
+    tr = tracker.make_tracker(m, rig, grid, body_height=height,
+                              templates_from=templates_from, **options)
     params = tracker.default_params()
     state = tracker.init(tr, params, jax.random.key(0), frames[0])
     sil = jnp.asarray(frames[1])
@@ -87,6 +87,8 @@ def main():
                     help="M4/M5's likelihood width (fixed: the paper's nu)")
     ap.add_argument("--orientation-templates", default="training+hull",
                     choices=("training+hull", "training"))
+    ap.add_argument("--mirror-mode", default="on", choices=("on", "off"),
+                    help="M4/M5's second likelihood mode at f^-1's mirror partner")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--json", action="store_true")
@@ -98,15 +100,17 @@ def main():
     test = synth.generate("dance_a", "loose", 8, 16, subject=1, seed=0, progress=False)
     frames = [test.frame_silhouettes(t) for t in range(test.n_frames)]
     h = float(test.subject.height)
-    r8 = bench_rig(m, test.rig, test.grid, frames, h, args.method, args.particles,
-                   args.repeats, args.batch, args.inverse, args.likelihood,
+    options = dict(method=args.method, n_particles=args.particles, inverse=args.inverse,
+                   likelihood=args.likelihood, mirror_mode=args.mirror_mode == "on")
+    r8 = bench_rig(m, test.rig, test.grid, frames, h, options, args.repeats, args.batch,
                    train_seq if hulls else None)
     four = list(FOUR_OF_EIGHT)
     r4 = bench_rig(m, test.rig.subset(four), test.grid, [f[four] for f in frames], h,
-                   args.method, args.particles, args.repeats, 1, args.inverse, args.likelihood,
+                   options, args.repeats, 1,
                    evaluate.camera_subset(train_seq, four) if hulls else None)
     result = {"device": str(jax.devices()[0]), "method": args.method, "inverse": args.inverse,
               "likelihood": args.likelihood, "orientation_templates": args.orientation_templates,
+              "mirror_mode": args.mirror_mode,
               "particles": args.particles, "image": f"{test.rig.width}x{test.rig.height}",
               "grid_voxels": test.grid.n_voxels, "voxel_mm": test.grid.voxel_size * 1e3,
               "fps_8cam": r8["fps"], "fps_4cam": r4["fps"],
@@ -124,7 +128,8 @@ def main():
         rows += [(f"vmapped batch of {r8['batch']}: ms per step", r8["batch_step_ms"]),
                  ("  frames per second, all sequences", r8["batch_fps_total"])]
     report(f"bench_step on {result['device']}: {args.method} (f^-1 {args.inverse}, "
-           f"likelihood {args.likelihood}, templates {args.orientation_templates}), "
+           f"likelihood {args.likelihood}, templates {args.orientation_templates}, "
+           f"mirror mode {args.mirror_mode}), "
            f"{args.particles} particles, "
            f"{result['image']}, {result['grid_voxels']} voxels of {result['voxel_mm']:.0f} mm",
            rows, result, args.json)
