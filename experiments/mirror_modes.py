@@ -14,7 +14,7 @@ with v the hull's descriptor at the track's orientation and a = f^-1(v) its dete
   from the body's forward axis);
 - **pose mirror**: b = the training latent point whose pose lies nearest the mirror
   image (`jaxvh.synth.mocap.mirror_angles`) of the pose of a's nearest training point, plus a's offset
-  from that point (`mirror_partners`).
+  from that point (`jaxvh.synth.mocap.mirror_partners`).
 
 Per candidate: its pose's RMS error against a's, the ratio r_b / r_a of the
 observation model's weighted squared residuals |W (v - mu_V(x))|^2, and the log weight
@@ -55,14 +55,6 @@ def mirror_descriptor(v, config: DescriptorConfig = DescriptorConfig()):
     return halves[..., ::-1].reshape(-1)
 
 
-def mirror_partners(train_angles, joint_names) -> tuple[np.ndarray, np.ndarray]:
-    """Per training frame (T, J degrees), the frame whose pose lies nearest its mirror
-    image, (T,) int, and that RMS distance, (T,) degrees."""
-    mirrored = mocap.mirror_angles(train_angles, joint_names)
-    dist = np.sqrt(np.mean((mirrored[:, None] - np.asarray(train_angles)[None]) ** 2, -1))
-    return dist.argmin(1), dist.min(1)
-
-
 @eqx.filter_jit
 def _frame(tr: tracker.Tracker, silhouettes, k, a, b_pose):
     """(b_descriptor, r_a, r_b_descriptor, r_b_pose, pose of b_descriptor, of b_pose)."""
@@ -78,7 +70,7 @@ def _frame(tr: tracker.Tracker, silhouettes, k, a, b_pose):
 def cell_frames(folder: Path, cell: str, sequences: dict) -> dict:
     """Per frame of the cell's test subjects: M3's legs swapped (1, 0, NaN), the RMS
     error of a and of each candidate (degrees), r_b / r_a and the log weight of each;
-    and per training frame, partner_deg (`mirror_partners`' distances)."""
+    and per training frame, partner_deg (`mocap.mirror_partners`' distances)."""
     cfg = json.loads((folder / "table1.json").read_text())["config"]
     motion, clip, clothing, cams = cell.split("-")
     cams = int(cams[1:])
@@ -86,7 +78,7 @@ def cell_frames(folder: Path, cell: str, sequences: dict) -> dict:
                                    cfg["train_seed"], cfg["dynamics_order"])
     train = table1.studio_views(clip, clothing, cfg["train_frames"], 0, cfg["train_seed"],
                                 [cams])[cams]
-    partners, partner_deg = mirror_partners(train.joint_angles, train.joint_names)
+    partners, partner_deg = mocap.mirror_partners(train.joint_angles, train.joint_names)
     X = np.asarray(m.gpdm.X)
     base = tracker.Tracker(m, table1.sized_plans(clip, clothing, cfg["train_frames"],
                                                  cfg["train_seed"], [cams])[cams],

@@ -367,12 +367,11 @@ def with_hull_templates(tracker: Tracker, sequence) -> Tracker:
 def with_mirror_mode(tracker: Tracker) -> Tracker:
     """The same tracker with the mirror mode (`mirror_mode`): each training latent point
     paired with the training point whose pose (`pose_from_latent`) lies nearest its
-    mirror image (`jaxvh.synth.mocap.mirror_angles`, RMS over the joint angles)."""
+    mirror image (`jaxvh.synth.mocap.mirror_partners`)."""
     m = tracker.model
     X = jnp.asarray(m.train_latent, jnp.float32)
-    poses = np.asarray(jax.vmap(lambda x: pose_from_latent(m, x))(X), np.float64)
-    mirrored = mocap.mirror_angles(poses, m.joint_names)
-    partner = np.argmin(np.mean((mirrored[:, None] - poses[None]) ** 2, -1), axis=1)
+    poses = jax.vmap(lambda x: pose_from_latent(m, x))(X)
+    partner, _ = mocap.mirror_partners(poses, m.joint_names)
     return dataclasses.replace(tracker, mirror_partners=X[partner])
 
 

@@ -3,7 +3,6 @@ import mirror_modes  # experiments/, on the tests' path (pyproject.toml)
 import numpy as np
 
 from jaxvh import descriptor as D
-from jaxvh.synth import mocap
 
 
 def test_mirror_descriptor_is_the_descriptor_of_the_reflected_volume(rng):
@@ -20,16 +19,6 @@ def test_mirror_descriptor_is_the_descriptor_of_the_reflected_volume(rng):
     want = D.descriptor(jnp.asarray(reflected), w, jnp.asarray(axis), H, theta)
     np.testing.assert_allclose(mirror_modes.mirror_descriptor(base), want, atol=1e-6)
     assert np.abs(np.asarray(base) - np.asarray(want)).max() > 1e-3
-
-
-def test_mirror_partners_find_the_half_cycle_of_a_symmetric_gait():
-    """Frames T/2 apart are each other's mirror image: each partner is exactly there."""
-    pose = mocap.resample(mocap.load_clip("walk"), 10, phase=0.1)
-    first = mocap.joint_angles(pose)
-    angles = np.concatenate([first, mocap.mirror_angles(first, mocap.JOINT_NAMES)])
-    partners, dist = mirror_modes.mirror_partners(angles, mocap.JOINT_NAMES)
-    np.testing.assert_array_equal(partners, (np.arange(20) + 10) % 20)
-    np.testing.assert_allclose(dist, 0, atol=1e-9)
 
 
 def test_summary_counts_by_hand():

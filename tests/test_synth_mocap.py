@@ -107,3 +107,13 @@ def test_mirror_angles_is_the_joint_angles_of_the_reflected_body():
     got = mocap.mirror_angles(mocap.joint_angles(pose), mocap.JOINT_NAMES)
     np.testing.assert_allclose(got, mocap.joint_angles(mirrored), atol=1e-6)
     assert np.abs(got - mocap.joint_angles(pose)).max() > 10   # a walk is not its mirror
+
+
+def test_mirror_partners_find_the_half_cycle_of_a_symmetric_gait():
+    """Frames T/2 apart are each other's mirror image: each partner is exactly there."""
+    pose = mocap.resample(mocap.load_clip("walk"), 10, phase=0.1)
+    first = mocap.joint_angles(pose)
+    angles = np.concatenate([first, mocap.mirror_angles(first, mocap.JOINT_NAMES)])
+    partners, dist = mocap.mirror_partners(angles, mocap.JOINT_NAMES)
+    np.testing.assert_array_equal(partners, (np.arange(20) + 10) % 20)
+    np.testing.assert_allclose(dist, 0, atol=1e-9)

@@ -313,6 +313,16 @@ def mirror_angles(angles, joint_names=JOINT_NAMES) -> np.ndarray:
     return out
 
 
+def mirror_partners(angles, joint_names=JOINT_NAMES) -> tuple[np.ndarray, np.ndarray]:
+    """Per pose of (T, J) degrees, the pose whose angles lie nearest its mirror image
+    (`mirror_angles`): its index, (T,) int, and that RMS distance over the joints, (T,)
+    degrees."""
+    angles = np.asarray(angles, np.float64)
+    mirrored = mirror_angles(angles, joint_names)
+    dist = np.sqrt(np.mean((mirrored[:, None] - angles[None]) ** 2, -1))
+    return dist.argmin(1), dist.min(1)
+
+
 def local_rotations(angles):
     """Inverse of `joint_angles`: (T, 28) degrees -> rotations (T, 8, 4) wxyz and hinges
     (T, 4) rad, in the clip's frame and joint order (as `Pose` holds them)."""
