@@ -103,7 +103,8 @@ def run_clip(args, motion: str, clip: str) -> dict:
     clothing = "tight" if motion in table1.TIGHT else "loose"
     m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
                                    args.seed)
-    plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.camera_list)
+    plans = table1.sized_plans(table1.studio_views(clip, clothing, args.train_frames, 0,
+                                                   args.seed, args.camera_list))
     params = tracker.default_params()
     # The width reads only the model and the likelihood setting: one tracker serves
     # every camera count and subject.

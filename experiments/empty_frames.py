@@ -115,7 +115,8 @@ def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
     clothing = "tight" if motion in table1.TIGHT else "loose"
     m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
                                    args.seed)
-    plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.camera_list)
+    plans = table1.sized_plans(table1.studio_views(clip, clothing, args.train_frames, 0,
+                                                   args.seed, args.camera_list))
     params = tracker.default_params()
     emptied = [g + i for g in args.gaps for i in range(args.gap_length)]
     cells = {str(c): {meth: [] for meth in args.method_list} for c in args.camera_list}

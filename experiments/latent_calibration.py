@@ -237,7 +237,8 @@ def run(args) -> dict:
                                        args.seed, args.dynamics_order)
         weights = jnp.asarray(bartlett_weights(m.config.descriptor, args.lag), jnp.float32)
         train_speed = synth.make_subject(0, args.seed).speed
-        plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.cameras)
+        plans = table1.sized_plans(table1.studio_views(clip, clothing, args.train_frames, 0,
+                                                       args.seed, args.cameras))
         for subject in range(args.first_subject, args.first_subject + args.subjects):
             views = table1.studio_views(clip, clothing, args.frames, subject, args.seed,
                                         args.cameras)

@@ -76,12 +76,12 @@ def cell_frames(folder: Path, cell: str, sequences: dict) -> dict:
     cams = int(cams[1:])
     m, _, _ = table1.trained_model(folder, motion, clip, clothing, cfg["train_frames"],
                                    cfg["train_seed"], cfg["dynamics_order"])
-    train = table1.studio_views(clip, clothing, cfg["train_frames"], 0, cfg["train_seed"],
-                                [cams])[cams]
+    train_views = table1.studio_views(clip, clothing, cfg["train_frames"], 0,
+                                      cfg["train_seed"], [cams])
+    train = train_views[cams]
     partners, partner_deg = mocap.mirror_partners(train.joint_angles, train.joint_names)
     X = np.asarray(m.gpdm.X)
-    base = tracker.Tracker(m, table1.sized_plans(clip, clothing, cfg["train_frames"],
-                                                 cfg["train_seed"], [cams])[cams],
+    base = tracker.Tracker(m, table1.sized_plans(train_views)[cams],
                            jnp.float32(m.body_height), inverse=cfg["inverse"])
     D, d = m.train_descriptors.shape[1], m.latent_dim
     nu_scale = cfg["params"]["nu_scale"]

@@ -97,9 +97,9 @@ def run(args) -> dict:
         clothing = "tight" if motion in table1.TIGHT else "loose"
         m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
                                        args.seed)
-        plans = table1.sized_plans(clip, clothing, args.train_frames, args.seed, args.cameras)
         training = table1.studio_views(clip, clothing, args.train_frames, 0, args.seed,
                                        args.cameras)
+        plans = table1.sized_plans(training)
         trackers = {}
         for c in args.cameras:
             tr = tracker.Tracker(m, plans[c], jnp.float32(m.body_height))

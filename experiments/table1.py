@@ -258,13 +258,12 @@ def studio_views(clip: str, clothing: str, frames: int, subject: int, seed: int,
             for c in cameras}
 
 
-def sized_plans(clip: str, clothing: str, frames: int, seed: int, cameras: list[int]) -> dict:
+def sized_plans(views: dict) -> dict:
     """Carving plans {cameras: CarvePlan} with their fixed lists sized on every third
-    frame of the training subject's sequence (`carve.sized_for`: 1.5 x the most a frame
-    needs, never below the defaults, which wide poses such as dance_b's and run's
-    overflow)."""
+    frame of the training subject's views {cameras: Sequence} (`studio_views`;
+    `carve.sized_for`: 1.5 x the most a frame needs, never below the defaults, which
+    wide poses such as dance_b's and run's overflow)."""
     grid = carve.studio_grid(0.01, synth.GRID_SIZE)
-    views = studio_views(clip, clothing, frames, 0, seed, cameras)
     return {c: carve.sized_for(carve.plan(v.rig, grid),
                                (v.frame_silhouettes(t) for t in range(0, v.n_frames, 3)))
             for c, v in views.items()}
@@ -461,7 +460,9 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                                              args.train_frames, args.train_seed,
                                              args.dynamics_order)
     result["training"][motion] = summary
-    plans = sized_plans(clip, clothing, args.train_frames, args.train_seed, args.cameras)
+    train_views = studio_views(clip, clothing, args.train_frames, 0, args.train_seed,
+                               args.cameras)
+    plans = sized_plans(train_views)
     result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
                                        for c, p in plans.items()}
     base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
@@ -469,8 +470,6 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                                likelihood=args.likelihood)
             for c in args.cameras}
     if args.orientation_templates == "training+hull":
-        train_views = studio_views(clip, clothing, args.train_frames, 0, args.train_seed,
-                                   args.cameras)
         base = {c: tracker.with_hull_templates(tr, train_views[c]) for c, tr in base.items()}
     if args.mirror_mode == "on":
         base = {c: tracker.with_mirror_mode(tr) for c, tr in base.items()}

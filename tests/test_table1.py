@@ -43,28 +43,37 @@ def test_the_training_seed_draws_the_training_subject(tmp_path, monkeypatch):
         table1.run(args)
     assert calls == [("walk", 0, 5, 40)]
 
-    # With the model and the plans given, the first rendering is the training subject
-    # of --train-seed, whose hulls the orientation templates take; with the training
-    # descriptors alone, validation subject 6 of --seed (M5's w_input is chosen on
-    # it), or test subject 1 without M5.
+    # With the model given, the training subject of --train-seed is rendered next (its
+    # hulls size the carving plans and make the orientation templates); after it,
+    # validation subject 6 of --seed (M5's w_input is chosen on it), or test subject 1
+    # without M5.
     _given_model_and_plans(monkeypatch)
-    for extra, subject, seed, frames in (
-            (["--train-seed", "5"], 0, 5, 300),
-            (["--orientation-templates", "training"], 6, 3, args.frames),
-            (["--orientation-templates", "training", "--methods", "M1,M4"], 1, 3, args.frames)):
+    monkeypatch.setattr(table1.tracker, "with_hull_templates", lambda tr, seq: tr)
+
+    def views(clip, clothing, frames, subject, seed, cameras):
+        calls.append((clip, subject, seed, frames))
+        if subject != 0:
+            raise _Rendered
+        return {c: None for c in cameras}
+
+    monkeypatch.setattr(table1, "studio_views", views)
+    for extra, train_seed, subject, frames in (
+            (["--train-seed", "5"], 5, 6, args.frames),
+            (["--orientation-templates", "training"], 3, 6, args.frames),
+            (["--orientation-templates", "training", "--methods", "M1,M4"], 3, 1, args.frames)):
         calls.clear()
         with pytest.raises(_Rendered):
             table1.run(table1.parse_args(["--clips", "walking=walk", "--seed", "3",
                                           "--methods", "M1,M5", "--out", str(tmp_path),
                                           *extra]))
-        assert calls == [("walk", subject, seed, frames)]
+        assert calls == [("walk", 0, train_seed, 300), ("walk", subject, 3, frames)]
 
 
 def _given_model_and_plans(monkeypatch):
     plan = SimpleNamespace(**{k: 1 for k in table1.carve.LIST_FIELDS})
     monkeypatch.setattr(table1, "trained_model",
                         lambda *a: (SimpleNamespace(body_height=1.7), {}, "digest"))
-    monkeypatch.setattr(table1, "sized_plans", lambda *a: {8: plan, 4: plan})
+    monkeypatch.setattr(table1, "sized_plans", lambda views: {8: plan, 4: plan})
     # The stand-in model has no training poses to pair with their mirror images.
     monkeypatch.setattr(table1.tracker, "with_mirror_mode", lambda tr: tr)
 
