@@ -2,8 +2,9 @@
 silhouettes at a few frames, and how soon the broken track is back.
 
 Per clip, camera count, subject and method (M4, M5 by default): the subject's
-`--frames`-frame track as `jaxvh table1` runs it (its models, carving lists and
-tracker defaults, M5's w_input the tracker's 0.1), and the same track, with the same
+`--frames`-frame track as `jaxvh table1` runs it (its models, carving lists, tracker
+defaults, orientation templates and mirror mode, `--orientation-templates` and
+`--mirror-mode` as table1's; M5's w_input the tracker's 0.1), and the same track, with the same
 random key, after the silhouettes of `--gap-length` frames from each frame of
 `--blank` were emptied (every pixel 0: no hull). Reported per gap: the broken
 track's per-frame RMS joint-angle error minus the unbroken track's (the excess) on
@@ -23,6 +24,7 @@ OUT serves.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -57,6 +59,7 @@ def parse_args(argv):
     ap.add_argument("--particles", type=int, default=256)
     ap.add_argument("--max-gap", type=int, default=tracker.MAX_GAP,
                     help="the tracker's max_gap: unusable frames in a row it bridges")
+    table1.add_tracker_options(ap)
     table1.add_model_folder_options(ap)
     args = ap.parse_args(argv)
     args.clip_pairs = table1.clip_pairs(ap, args.clips)
@@ -115,8 +118,14 @@ def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
     clothing = "tight" if motion in table1.TIGHT else "loose"
     m, _, _ = table1.trained_model(args.out, motion, clip, clothing, args.train_frames,
                                    args.seed)
-    plans = table1.sized_plans(table1.studio_views(clip, clothing, args.train_frames, 0,
-                                                   args.seed, args.camera_list))
+    train_views = table1.studio_views(clip, clothing, args.train_frames, 0, args.seed,
+                                      args.camera_list)
+    plans = table1.sized_plans(train_views)
+    base = {c: table1.with_run_options(
+                tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
+                                n_particles=args.particles, max_gap=args.max_gap),
+                train_views[c], args)
+            for c in args.camera_list}
     params = tracker.default_params()
     emptied = [g + i for g in args.gaps for i in range(args.gap_length)]
     cells = {str(c): {meth: [] for meth in args.method_list} for c in args.camera_list}
@@ -127,9 +136,8 @@ def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
         for c, view in views.items():
             broken = blanked(view, emptied)       # one copy of the frames per view
             for meth in args.method_list:
-                tr = tracker.Tracker(m, plans[c], jnp.float32(view.subject.height),
-                                     n_particles=args.particles, method=meth,
-                                     max_gap=args.max_gap)
+                tr = dataclasses.replace(base[c], method=meth,
+                                         body_height=jnp.float32(view.subject.height))
                 good, bad = track_pair(tr, params, key, view, broken)
                 finite = all(bool(np.isfinite(bad[k]).all())
                              for k in ("joint_angles", "latent", "theta"))

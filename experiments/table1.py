@@ -105,6 +105,28 @@ def add_model_folder_options(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
 
 
+def add_tracker_options(ap: argparse.ArgumentParser) -> None:
+    """--orientation-templates and --mirror-mode, what `with_run_options` adds to a
+    tracker, for table1 and the scripts that track as it does."""
+    ap.add_argument("--orientation-templates", default="training+hull", choices=TEMPLATES,
+                    help="what every method's orientation is matched against: the training "
+                         "descriptors and the training subject's hulls seen by each rig "
+                         "(default; tracker.with_hull_templates), or the training "
+                         "descriptors alone (before 2026-12-23)")
+    ap.add_argument("--mirror-mode", default="on", choices=("on", "off"),
+                    help="M4/M5 weigh each particle by a second likelihood mode at the mirror "
+                         "image of f^-1 too (on, the default: tracker.with_mirror_mode), or "
+                         "not (off, every run before 2026-12-23 16:00)")
+
+
+def with_run_options(tr: tracker.Tracker, train_view, args) -> tracker.Tracker:
+    """tr with what `add_tracker_options` asks for: the orientation templates of the
+    training subject's view by tr's rig (a Sequence) and the mirror mode."""
+    if args.orientation_templates == "training+hull":
+        tr = tracker.with_hull_templates(tr, train_view)
+    return tracker.with_mirror_mode(tr) if args.mirror_mode == "on" else tr
+
+
 def subjects_and_cameras(ap: argparse.ArgumentParser, args) -> None:
     """args.subjects and args.cameras ("6,7", "8,4") -> args.subject_list (subject
     numbers >= 1) and args.camera_list (camera counts >= 1); a usage error if not."""
@@ -158,15 +180,7 @@ def parse_args(argv):
     ap.add_argument("--dynamics-order", default="auto", type=model.dynamics_order,
                     help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
                          "or auto (default): the better fit of the two")
-    ap.add_argument("--orientation-templates", default="training+hull", choices=TEMPLATES,
-                    help="what every method's orientation is matched against: the training "
-                         "descriptors and the training subject's hulls seen by each rig "
-                         "(default; tracker.with_hull_templates), or the training "
-                         "descriptors alone (before 2026-12-23)")
-    ap.add_argument("--mirror-mode", default="on", choices=("on", "off"),
-                    help="M4/M5 weigh each particle by a second likelihood mode at the mirror "
-                         "image of f^-1 too (on, the default: tracker.with_mirror_mode), or "
-                         "not (off, every run before 2026-12-23 16:00)")
+    add_tracker_options(ap)
     ap.add_argument("--diagnose-every", type=int, default=10,
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
@@ -465,14 +479,12 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
     plans = sized_plans(train_views)
     result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
                                        for c, p in plans.items()}
-    base = {c: tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
-                               n_particles=args.particles, inverse=args.inverse,
-                               likelihood=args.likelihood)
+    base = {c: with_run_options(tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
+                                                n_particles=args.particles,
+                                                inverse=args.inverse,
+                                                likelihood=args.likelihood),
+                                train_views[c], args)
             for c in args.cameras}
-    if args.orientation_templates == "training+hull":
-        base = {c: tracker.with_hull_templates(tr, train_views[c]) for c, tr in base.items()}
-    if args.mirror_mode == "on":
-        base = {c: tracker.with_mirror_mode(tr) for c, tr in base.items()}
 
     def tag(c, s, meth, p):
         return (f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
