@@ -113,6 +113,8 @@ def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkey
     result = table1.run(table1.parse_args(
         ["--clips", "walking=walk", "--methods", "M4,M5", "--subjects", "2", "--frames", "4",
          "--diagnose-every", "0", "--orientation-templates", "training", "--out", str(tmp_path)]))
+    assert (result["config"]["orientation_templates"], result["config"]["mirror_mode"]) == (
+        "training", "on")
     chosen = result["w_input"]["walking"]
     assert chosen["8"]["chosen"] == 1e6 and chosen["4"]["chosen"] == pytest.approx(0.1)
     assert chosen["8"]["validation_rms_deg"] == pytest.approx({"0.1": 2.0, "1e+06": 1.75})
