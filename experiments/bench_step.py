@@ -24,6 +24,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import table1
 from common import median_seconds, report
 
 from jaxvh import carve, evaluate, synth, tracker
@@ -85,10 +86,7 @@ def main():
                     help="f^-1 (rvm: the paper's RVM alone)")
     ap.add_argument("--likelihood", default="adaptive", choices=tracker.LIKELIHOODS,
                     help="M4/M5's likelihood width (fixed: the paper's nu)")
-    ap.add_argument("--orientation-templates", default="training+hull",
-                    choices=("training+hull", "training"))
-    ap.add_argument("--mirror-mode", default="on", choices=("on", "off"),
-                    help="M4/M5's second likelihood mode at f^-1's mirror partner")
+    table1.add_tracker_options(ap)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--json", action="store_true")
