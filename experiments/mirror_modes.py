@@ -14,7 +14,14 @@ with v the hull's descriptor at the track's orientation and a = f^-1(v) its dete
   from the body's forward axis);
 - **pose mirror**: b = the training latent point whose pose lies nearest the mirror
   image (`jaxvh.synth.mocap.mirror_angles`) of the pose of a's nearest training point, plus a's offset
-  from that point (`jaxvh.synth.mocap.mirror_partners`).
+  from that point (`jaxvh.synth.mocap.mirror_partners`);
+- **pose mirror, refined**: the pose mirror refined on v (`gpdm.invert` from it), the
+  local minimum of the residual in the mirror image's basin;
+- **true basin** (an oracle, not a mode a tracker could build): b = the refinement on
+  v (`gpdm.invert`) of x*, the latent point whose pose lies nearest the true pose
+  (`latent_calibration.oracle_latent`), the local minimum of the residual in the true
+  pose's basin. Where r_b > r_a, the observation model itself prefers the detection's
+  (swapped) phase to the truth's.
 
 Per candidate: its pose's RMS error against a's, the ratio r_b / r_a of the
 observation model's weighted squared residuals |W (v - mu_V(x))|^2, and the log weight
@@ -41,6 +48,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import table1
+from latent_calibration import oracle_latent
 from tqdm import tqdm
 
 from jaxvh import evaluate, gpdm, tracker
@@ -55,16 +63,24 @@ def mirror_descriptor(v, config: DescriptorConfig = DescriptorConfig()):
     return halves[..., ::-1].reshape(-1)
 
 
+CANDIDATES = ("desc", "pose", "refined", "truth")
+
+
 @eqx.filter_jit
-def _frame(tr: tracker.Tracker, silhouettes, k, a, b_pose):
-    """(b_descriptor, r_a, r_b_descriptor, r_b_pose, pose of b_descriptor, of b_pose)."""
+def _frame(tr: tracker.Tracker, silhouettes, k, a, b_pose, truth, train_poses):
+    """r_a and, per candidate (descriptor mirror, pose mirror, it refined, true basin),
+    (r_b, pose of b), given the true joint angles truth (J,) and the training poses (N, J)."""
     m = tr.model
     V, _, _ = tracker._observe(tr, silhouettes)
     v = V[k]
     b_desc = tracker.inverse(m, mirror_descriptor(v, m.config.descriptor), tr.inverse)
+    nearest = jnp.argsort(jnp.sum((train_poses - truth) ** 2, 1))[:4]
+    starts = jnp.concatenate([m.train_latent[nearest], a[None]])
+    b_truth = gpdm.invert(m.gpdm, v, oracle_latent(m, truth, starts))
     r = lambda x: jnp.sum(gpdm.weighted_residual(m.gpdm, x, v) ** 2)
-    return (b_desc, r(a), r(b_desc), r(b_pose), tracker.pose_from_latent(m, b_desc),
-            tracker.pose_from_latent(m, b_pose))
+    b_refined = gpdm.invert(m.gpdm, v, b_pose)
+    return r(a), [(r(b), tracker.pose_from_latent(m, b))
+                  for b in (b_desc, b_pose, b_refined, b_truth)]
 
 
 def cell_frames(folder: Path, cell: str, sequences: dict) -> dict:
@@ -81,12 +97,13 @@ def cell_frames(folder: Path, cell: str, sequences: dict) -> dict:
     train = train_views[cams]
     partners, partner_deg = mocap.mirror_partners(train.joint_angles, train.joint_names)
     X = np.asarray(m.gpdm.X)
+    train_poses = jax.vmap(lambda x: tracker.pose_from_latent(m, x))(m.train_latent)
     base = tracker.Tracker(m, table1.sized_plans(train_views)[cams],
                            jnp.float32(m.body_height), inverse=cfg["inverse"])
     D, d = m.train_descriptors.shape[1], m.latent_dim
     nu_scale = cfg["params"]["nu_scale"]
-    rows = {k: [] for k in ("swapped", "err_a", "err_desc", "err_pose", "ratio_desc",
-                            "ratio_pose", "logw_desc", "logw_pose")}
+    rows = {k: [] for k in ("swapped", "err_a") + tuple(
+        f"{q}_{c}" for q in ("err", "ratio", "logw") for c in CANDIDATES)}
     for seq_name in sorted(s for s in sequences if s.startswith(cell + "-s")):
         subject = int(seq_name.rsplit("-s", 1)[1])
         with np.load(sequences[seq_name]["M3"]) as f:
@@ -99,14 +116,13 @@ def cell_frames(folder: Path, cell: str, sequences: dict) -> dict:
             a = track["latent"][t]
             near = int(np.argmin(np.sum((X - a) ** 2, 1)))
             b_pose = X[partners[near]] + (a - X[near])
-            out = jax.device_get(_frame(tr, jnp.asarray(seq.frame_silhouettes(t)),
-                                        steps[t] % tr.n_candidates, jnp.float32(a),
-                                        jnp.float32(b_pose)))
-            _, r_a, r_desc, r_pose, p_desc, p_pose = out
             truth = seq.joint_angles[t:t + 1]
+            r_a, modes = jax.device_get(_frame(
+                tr, jnp.asarray(seq.frame_silhouettes(t)), steps[t] % tr.n_candidates,
+                jnp.float32(a), jnp.float32(b_pose), jnp.float32(truth[0]), train_poses))
             rows["swapped"].append(track["limbs_swapped"][t, 0])
             rows["err_a"].append(track["rms_deg"][t])
-            for name, r_b, pose in (("desc", r_desc, p_desc), ("pose", r_pose, p_pose)):
+            for name, (r_b, pose) in zip(CANDIDATES, modes):
                 rows[f"err_{name}"].append(evaluate.rms_per_frame(pose[None], truth)[0])
                 rows[f"ratio_{name}"].append(r_b / r_a)
                 rows[f"logw_{name}"].append(-(r_b - r_a) * (D - d) / (2 * nu_scale * r_a))
@@ -128,7 +144,7 @@ def summary(frames: dict) -> dict:
             continue
         row = {"frames": int(sel.sum()),
                "rms_a": round(float(np.sqrt(np.mean(frames["err_a"][sel] ** 2))), 2)}
-        for name in ("desc", "pose"):
+        for name in CANDIDATES:
             err = frames[f"err_{name}"][sel]
             row[name] = {
                 "rms": round(float(np.sqrt(np.mean(err ** 2))), 2),
@@ -141,18 +157,19 @@ def summary(frames: dict) -> dict:
 
 
 def ratio_bins(frames: dict, n: int = 50) -> np.ndarray:
-    """(n + 1,) histogram edges over log10 r_b / r_a of both candidates: -0.5 to 2, or
+    """(n + 1,) histogram edges over log10 r_b / r_a of every candidate: -0.5 to 2, or
     wider to hold every frame's ratio."""
-    ratios = np.log10(np.concatenate([frames["ratio_desc"], frames["ratio_pose"]]))
+    ratios = np.log10(np.concatenate([frames[f"ratio_{c}"] for c in CANDIDATES]))
     return np.linspace(min(-0.5, ratios.min()), max(2.0, ratios.max()), n + 1)
 
 
 def figure(frames: dict, cell: str, path: Path) -> None:
-    """Histograms of log10(r_b / r_a) of both candidates, swapped and straight frames."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.2), sharey=True)
+    """Histograms of log10(r_b / r_a) of every candidate, swapped and straight frames."""
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True, sharey=True)
+    axes = axes.ravel()
     bins = ratio_bins(frames)
-    for ax, (name, title) in zip(axes, (("desc", "descriptor mirror"),
-                                        ("pose", "pose mirror"))):
+    titles = ("descriptor mirror", "pose mirror", "pose mirror refined", "true basin (oracle)")
+    for ax, name, title in zip(axes, CANDIDATES, titles):
         for label, flag in (("M3 legs swapped", 1.0), ("M3 legs straight", 0.0)):
             sel = frames["swapped"] == flag
             ax.hist(np.log10(frames[f"ratio_{name}"][sel]), bins=bins, density=True,
@@ -160,7 +177,8 @@ def figure(frames: dict, cell: str, path: Path) -> None:
         ax.axvline(0, color="k", lw=0.8)
         ax.set_xlabel("log10 r_b / r_a (residual of the mode over f^-1's)")
         ax.set_title(f"{cell}: {title}", fontsize=9)
-    axes[0].set_ylabel("density")
+    for ax in axes[::2]:
+        ax.set_ylabel("density")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -195,14 +213,14 @@ def main(argv=None) -> dict:
         result[cell] = summary(frames)
         if cell == drawn:
             figure(frames, cell, args.out)
-    print(f"{'cell':28s} {'frames':8s} {'n':>4s} {'rms a':>6s} | {'mode':5s} {'rms':>6s} "
+    print(f"{'cell':28s} {'frames':8s} {'n':>4s} {'rms a':>6s} | {'mode':7s} {'rms':>6s} "
           f"{'better%':>7s} {'r_b/r_a':>7s} {'w>5%':>5s}")
     for cell, by in result.items():
         for label, row in ((k, r) for k, r in by.items() if k != "mirror_partner_deg"):
-            for name in ("desc", "pose") if row["frames"] else ():
+            for name in CANDIDATES if row["frames"] else ():
                 c = row[name]
                 print(f"{cell:28s} {label:8s} {row['frames']:4d} {row['rms_a']:6.2f} | "
-                      f"{name:5s} {c['rms']:6.2f} {c['better_pct']:7.1f} "
+                      f"{name:7s} {c['rms']:6.2f} {c['better_pct']:7.1f} "
                       f"{c['median_ratio']:7.2f} {c['weight_over_5pct']:5.1f}")
         print(f"{cell:28s} the pose mirror's partner lies a median "
               f"{by['mirror_partner_deg']:.2f} degrees from the mirrored training pose")

@@ -30,7 +30,13 @@ def test_summary_counts_by_hand():
               "ratio_desc": np.array([1.0, 3.0, 2.0, 8.0, 1.0]),
               "ratio_pose": np.array([4.0, 4.0, 4.0, 4.0, 1.0]),
               "logw_desc": np.array([0.0, -5.0, -1.0, -9.0, 0.0]),
-              "logw_pose": np.array([-4.0, -4.0, -4.0, -4.0, 0.0])}
+              "logw_pose": np.array([-4.0, -4.0, -4.0, -4.0, 0.0]),
+              "err_refined": np.array([25.0, 30.0, 5.0, 5.0, 1.0]),
+              "ratio_refined": np.array([0.5, 0.5, 0.5, 0.5, 1.0]),
+              "logw_refined": np.array([0.0, 0.0, 0.0, 0.0, 0.0]),
+              "err_truth": np.array([2.0, 2.0, 1.0, 6.0, 1.0]),
+              "ratio_truth": np.array([0.5, 1.5, 3.0, 2.0, 1.0]),
+              "logw_truth": np.array([1.0, -1.0, -2.0, -1.0, 0.0])}
     got = mirror_modes.summary(frames)
     assert got["mirror_partner_deg"] == 2.0
     assert got["swapped"]["frames"] == 2 and got["straight"]["frames"] == 2
@@ -41,6 +47,12 @@ def test_summary_counts_by_hand():
     assert got["straight"]["desc"]["better_pct"] == 50.0
     assert got["straight"]["pose"] == {"rms": 40.0, "better_pct": 0.0, "median_ratio": 4.0,
                                        "weight_over_5pct": 0.0}
+    assert got["swapped"]["truth"] == {"rms": 2.0, "better_pct": 100.0, "median_ratio": 1.0,
+                                       "weight_over_5pct": 100.0}
+    assert got["straight"]["truth"]["better_pct"] == 50.0
+    assert got["swapped"]["refined"]["better_pct"] == 50.0
+    assert got["straight"]["refined"] == {"rms": 5.0, "better_pct": 0.0, "median_ratio": 0.5,
+                                          "weight_over_5pct": 100.0}
     none_swapped = mirror_modes.summary(frames | {k: v[2:4] for k, v in frames.items()
                                                        if k != "partner_deg"})
     assert none_swapped["swapped"] == {"frames": 0} and none_swapped["straight"]["frames"] == 2
@@ -49,9 +61,10 @@ def test_summary_counts_by_hand():
 def test_figure_draws_every_ratio(tmp_path):
     """Ratios far outside the default range widen the bins instead of falling off."""
     frames = {"swapped": np.array([1.0, 0.0, 0.0]), "ratio_desc": np.array([1e-3, 2.0, 1e4]),
-              "ratio_pose": np.array([1.0, 3.0, 5.0])}
+              "ratio_pose": np.array([1.0, 3.0, 5.0]), "ratio_refined": np.array([1.0, 1.0, 1.0]),
+              "ratio_truth": np.array([1e-4, 1.0, 1.0])}
     edges = mirror_modes.ratio_bins(frames)
-    assert edges[0] == -3.0 and edges[-1] == 4.0 and len(edges) == 51
+    assert edges[0] == -4.0 and edges[-1] == 4.0 and len(edges) == 51
     assert mirror_modes.ratio_bins({k: v[1:2] for k, v in frames.items()})[[0, -1]].tolist() \
         == [-0.5, 2.0]
     mirror_modes.figure(frames, "walking-crawl-loose-c8", tmp_path / "m.png")
