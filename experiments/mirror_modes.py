@@ -74,11 +74,11 @@ def _frame(tr: tracker.Tracker, silhouettes, k, a, b_pose, truth, train_poses):
     V, _, _ = tracker._observe(tr, silhouettes)
     v = V[k]
     b_desc = tracker.inverse(m, mirror_descriptor(v, m.config.descriptor), tr.inverse)
+    b_refined = gpdm.invert(m.gpdm, v, b_pose)
     nearest = jnp.argsort(jnp.sum((train_poses - truth) ** 2, 1))[:4]
     starts = jnp.concatenate([m.train_latent[nearest], a[None]])
     b_truth = gpdm.invert(m.gpdm, v, oracle_latent(m, truth, starts))
     r = lambda x: jnp.sum(gpdm.weighted_residual(m.gpdm, x, v) ** 2)
-    b_refined = gpdm.invert(m.gpdm, v, b_pose)
     return r(a), [(r(b), tracker.pose_from_latent(m, b))
                   for b in (b_desc, b_pose, b_refined, b_truth)]
 
