@@ -2,14 +2,15 @@
 
     python experiments/table1.py [--clips dance=dance_a,exercise=jump,walking=walk]
         [--subjects 5] [--frames 300] [--train-frames 300] [--seed 0] [--train-seed S]
-        [--filter-seed S] [--out table1]
+        [--train-subject-from FIELD=SEED,...] [--filter-seed S] [--out table1]
         [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
         [--params process_noise=0.2,...] [--w-input-choices 0.1,1e6]
         [--validation-subjects 6,7] [--mirror-mode on|off]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
-the training sequence (subject 0 of `--train-seed`, by default `--seed`;
+the training sequence (subject 0 of `--train-seed`, by default `--seed`, with the
+fields `--train-subject-from` names taken from subject 0 of other seeds;
 `--train-frames` frames, 8 cameras) trains one model (cached in OUT/models/), then
 every test subject 1..S (of `--seed`) is rendered once with 8 cameras (the 4-camera
 setting is its subset `jaxvh.cameras.FOUR_OF_EIGHT`; a count that does not divide 8,
@@ -93,6 +94,26 @@ def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
     return pairs
 
 
+def subject_fields(ap: argparse.ArgumentParser, text: str) -> dict[str, int]:
+    """`--train-subject-from` "FIELD=SEED,..." -> {field: seed}, in synth.Subject's order."""
+    pairs = dict(item.split("=", 1) for item in text.split(",") if "=" in item)
+    bad = [item for item in text.split(",") if item and "=" not in item]
+    bad += [f for f in pairs if f not in synth.Subject._fields]
+    if bad or not all(re.fullmatch(r"-?\d+", v) for v in pairs.values()):
+        ap.error(f"--train-subject-from must be FIELD=SEED pairs, FIELD one of "
+                 f"{', '.join(synth.Subject._fields)} and SEED an integer; got {text!r}")
+    return {f: int(pairs[f]) for f in synth.Subject._fields if f in pairs}
+
+
+def training_subject(seed: int, fields_from: dict[str, int]) -> int | synth.Subject:
+    """Subject 0 of `seed`: its index, or with `fields_from` {field: seed} the
+    synth.Subject with those fields taken from subject 0 of those seeds."""
+    if not fields_from:
+        return 0
+    return synth.make_subject(0, seed)._replace(
+        **{f: getattr(synth.make_subject(0, s), f) for f, s in fields_from.items()})
+
+
 def add_model_folder_options(ap: argparse.ArgumentParser) -> None:
     """--seed, --train-frames (the models' training frames), --out (a table1 run's
     OUT, whose models/ the script reads or trains into) and --json, for the scripts
@@ -159,6 +180,11 @@ def parse_args(argv):
                     help="seed of the training subject (default: --seed): another draw of "
                          "the training sequence, and so of the models, before the same test "
                          "subjects (training chance)")
+    ap.add_argument("--train-subject-from", default="", metavar="FIELD=SEED,...",
+                    help="the training subject with these fields (of synth.Subject: "
+                         f"{', '.join(synth.Subject._fields)}) taken from subject 0 of "
+                         "SEED, e.g. height=0: which of its properties a cell's ordering "
+                         "depends on")
     ap.add_argument("--out", type=Path, default=Path("table1"))
     ap.add_argument("--methods", default="M1,M2,M3,M4,M5")
     ap.add_argument("--cameras", default="8,4")
@@ -186,6 +212,7 @@ def parse_args(argv):
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
     a = ap.parse_args(argv)
     a.clips = dict(clip_pairs(ap, a.clips))
+    a.train_subject_from = subject_fields(ap, a.train_subject_from)
     a.methods = [m for m in a.methods.split(",") if m]
     a.cameras = [int(c) for c in a.cameras.split(",") if c]
     bad = [m for m in a.methods if m not in tracker.METHODS]
@@ -227,17 +254,19 @@ def parse_args(argv):
 
 
 def model_stem(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int,
-               order: int | str = "auto"):
+               order: int | str = "auto", fields_from: dict[str, int] | None = None):
     """OUT/models/ path, without suffix, of the motion's model (.npz) and summary (.json)."""
-    return out / "models" / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}-dynamics{order}"
+    swapped = "".join(f"-{f}{s}" for f, s in (fields_from or {}).items())
+    return (out / "models"
+            / f"{motion}-{clip}-{clothing}-f{frames}-seed{seed}{swapped}-dynamics{order}")
 
 
 def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int, seed: int,
-                  order: int | str = "auto"):
-    """The motion's model (GPDM dynamics of `order`) from OUT/models/ or trained now
-    (also when the cached file is one this jaxvh cannot read); (Model, summary dict,
-    digest of the model file)."""
-    stem = model_stem(out, motion, clip, clothing, frames, seed, order)
+                  order: int | str = "auto", fields_from: dict[str, int] | None = None):
+    """The motion's model (GPDM dynamics of `order`) trained on `training_subject(seed,
+    fields_from)`, from OUT/models/ or trained now (also when the cached file is one
+    this jaxvh cannot read); (Model, summary dict, digest of the model file)."""
+    stem = model_stem(out, motion, clip, clothing, frames, seed, order, fields_from)
     path, info = stem.with_suffix(".npz"), stem.with_suffix(".json")
     if path.is_file() and info.is_file():
         try:
@@ -248,7 +277,8 @@ def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int,
             return m, json.loads(info.read_text()), _digest(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    seq = synth.generate(clip, clothing, 8, frames, 0, seed)
+    seq = synth.generate(clip, clothing, 8, frames, training_subject(seed, fields_from or {}),
+                         seed)
     m, summary = model.train(seq, model.TrainConfig(dynamics_order=order))
     summary["render_and_train_s"] = round(time.perf_counter() - start, 2)
     model.save(m, path)
@@ -260,7 +290,7 @@ def _digest(path: Path) -> str:
     return hashlib.sha1(path.read_bytes()).hexdigest()[:8]
 
 
-def studio_views(clip: str, clothing: str, frames: int, subject: int, seed: int,
+def studio_views(clip: str, clothing: str, frames: int, subject: int | synth.Subject, seed: int,
                  cameras: list[int]) -> dict:
     """Subject `subject` seen by each camera count: {cameras: Sequence}. Counts that
     divide 8 share one 8-camera rendering (its evenly spaced subsets, `camera_subset`);
@@ -472,10 +502,11 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
     clothing = "tight" if motion in TIGHT else "loose"
     m, summary, model_digest = trained_model(out, motion, clip, clothing,
                                              args.train_frames, args.train_seed,
-                                             args.dynamics_order)
+                                             args.dynamics_order, args.train_subject_from)
     result["training"][motion] = summary
-    train_views = studio_views(clip, clothing, args.train_frames, 0, args.train_seed,
-                               args.cameras)
+    train_views = studio_views(clip, clothing, args.train_frames,
+                               training_subject(args.train_seed, args.train_subject_from),
+                               args.train_seed, args.cameras)
     plans = sized_plans(train_views)
     result["carving_lists"][motion] = {str(c): {k: getattr(p, k) for k in carve.LIST_FIELDS}
                                        for c, p in plans.items()}
@@ -578,6 +609,7 @@ def run(args) -> dict:
                          "train_frames": args.train_frames,
                          "seed": args.seed, "filter_seed": args.filter_seed,
                          "train_seed": args.train_seed,
+                         "train_subject_from": args.train_subject_from,
                          "methods": args.methods, "cameras": args.cameras,
                          "particles": args.particles, "inverse": args.inverse,
                          "likelihood": args.likelihood,
@@ -650,10 +682,11 @@ def markdown(result: dict) -> str:
     cfg = result["config"]
     motions = list(result["rms_deg"])
     first, last = cfg["first_subject"], cfg["first_subject"] + cfg["subjects"] - 1
+    swapped = "".join(f", its {f} seed {s}'s" for f, s in cfg.get("train_subject_from", {}).items())
     lines = ["# Table 1 on the studio: RMS joint-angle error (degrees), ours (paper)", "",
              f"Subjects {first}..{last} x {cfg['frames']} frames per motion (training "
              f"subject 0 x {cfg.get('train_frames', cfg['frames'])} frames, seed "
-             f"{cfg.get('train_seed', cfg['seed'])}), seed {cfg['seed']} (particle filters: "
+             f"{cfg.get('train_seed', cfg['seed'])}{swapped}), seed {cfg['seed']} (particle filters: "
              f"{cfg.get('filter_seed', cfg['seed'])}), "
              f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
              f"width {cfg.get('likelihood', 'fixed')}"
@@ -768,7 +801,8 @@ def figure7(traces, args, out, path):
     motion = _dance(args)
     clothing = "tight" if motion in TIGHT else "loose"
     m = model.load(model_stem(out, motion, args.clips[motion], clothing, args.train_frames,
-                              args.train_seed, args.dynamics_order).with_suffix(".npz"))
+                              args.train_seed, args.dynamics_order,
+                              args.train_subject_from).with_suffix(".npz"))
     X = np.asarray(m.train_latent)
     c = args.cameras[0]
     subjects = list(range(args.first_subject, args.first_subject + min(args.subjects, 2)))

@@ -18,6 +18,40 @@ def test_the_training_and_filter_seeds_follow_seed_unless_set():
     assert table1.parse_args(["--dynamics-order", "2"]).dynamics_order == 2
 
 
+def test_the_training_subject_takes_the_named_fields_from_other_seeds(tmp_path, monkeypatch):
+    """--train-subject-from height=0,skirt=1: the training sequence's subject is subject 0
+    of --train-seed with height and skirt those of subject 0 of seeds 0 and 1; its model
+    is cached apart from the unaltered subject's."""
+    a = table1.parse_args(["--train-seed", "5", "--train-subject-from", "skirt=1,height=0"])
+    assert a.train_subject_from == {"height": 0, "skirt": 1}
+    calls = []
+
+    def render(clip, clothing, n_cameras, frames, subject, seed, **kw):
+        calls.append((subject, seed))
+        raise _Rendered
+
+    monkeypatch.setattr(table1.synth, "generate", render)
+    with pytest.raises(_Rendered):
+        table1.run(table1.parse_args(["--clips", "walking=walk", "--train-seed", "5",
+                                      "--train-subject-from", "skirt=1,height=0",
+                                      "--out", str(tmp_path)]))
+    (subject, seed), = calls
+    own, seed0, seed1 = (table1.synth.make_subject(0, s) for s in (5, 0, 1))
+    assert seed == 5 and subject.height == seed0.height and subject.skirt == seed1.skirt
+    assert subject._replace(height=own.height, skirt=own.skirt) == own
+    stems = {table1.model_stem(tmp_path, "walking", "walk", "loose", 300, 5, "auto", f)
+             for f in ({}, None, {"height": 0}, {"height": 1}, {"girth": 0})}
+    assert len(stems) == 4
+
+
+@pytest.mark.parametrize("fields", ["waist=0", "height", "height=x"])
+def test_a_bad_training_subject_field_is_a_usage_error(capsys, fields):
+    with pytest.raises(SystemExit) as exit_:
+        table1.parse_args(["--train-subject-from", fields])
+    assert exit_.value.code == 2
+    assert "--train-subject-from must be FIELD=SEED pairs" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("clips, message", [("dance=moonwalk", "unknown motion 'moonwalk'"),
                                             ("dance_a", "motion=clip pairs")])
 def test_a_bad_clip_is_a_usage_error(capsys, clips, message):
