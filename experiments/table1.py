@@ -80,10 +80,15 @@ TABLES = ("rms_deg", "geodesic_deg", "heading_error_deg", "heading_error_median_
     f"{limbs}_swapped_pct" for limbs, _ in evaluate.SWAP_HINGES) + ("rms_unswapped_deg",)
 
 
+def _pairs(text: str) -> list[tuple[str, ...]]:
+    """"a=b,c=d" -> [("a", "b"), ("c", "d")]; an item without "=" stays a 1-tuple."""
+    return [tuple(kv.split("=", 1)) for kv in text.split(",") if kv]
+
+
 def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
     """"motion=clip,..." -> [(motion, clip), ...]; a usage error (ap.error) for a malformed
     pair or a clip the loader does not know."""
-    pairs = [tuple(kv.split("=", 1)) for kv in text.split(",") if kv]
+    pairs = _pairs(text)
     if not pairs or any(len(p) != 2 for p in pairs):
         ap.error(f"--clips must be motion=clip pairs, got {text!r}")
     for _, clip in pairs:
@@ -96,16 +101,16 @@ def clip_pairs(ap: argparse.ArgumentParser, text: str) -> list[tuple[str, str]]:
 
 def subject_fields(ap: argparse.ArgumentParser, text: str) -> dict[str, int]:
     """`--train-subject-from` "FIELD=SEED,..." -> {field: seed}, in synth.Subject's order."""
-    pairs = dict(item.split("=", 1) for item in text.split(",") if "=" in item)
-    bad = [item for item in text.split(",") if item and "=" not in item]
-    bad += [f for f in pairs if f not in synth.Subject._fields]
-    if bad or not all(re.fullmatch(r"-?\d+", v) for v in pairs.values()):
+    pairs = _pairs(text)
+    if any(len(p) != 2 or p[0] not in synth.Subject._fields or not re.fullmatch(r"-?\d+", p[1])
+           for p in pairs):
         ap.error(f"--train-subject-from must be FIELD=SEED pairs, FIELD one of "
                  f"{', '.join(synth.Subject._fields)} and SEED an integer; got {text!r}")
-    return {f: int(pairs[f]) for f in synth.Subject._fields if f in pairs}
+    seeds = dict(pairs)
+    return {f: int(seeds[f]) for f in synth.Subject._fields if f in seeds}
 
 
-def training_subject(seed: int, fields_from: dict[str, int]) -> int | synth.Subject:
+def training_subject(seed: int, fields_from: dict[str, int] | None) -> int | synth.Subject:
     """Subject 0 of `seed`: its index, or with `fields_from` {field: seed} the
     synth.Subject with those fields taken from subject 0 of those seeds."""
     if not fields_from:
@@ -277,8 +282,7 @@ def trained_model(out: Path, motion: str, clip: str, clothing: str, frames: int,
             return m, json.loads(info.read_text()), _digest(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    seq = synth.generate(clip, clothing, 8, frames, training_subject(seed, fields_from or {}),
-                         seed)
+    seq = synth.generate(clip, clothing, 8, frames, training_subject(seed, fields_from), seed)
     m, summary = model.train(seq, model.TrainConfig(dynamics_order=order))
     summary["render_and_train_s"] = round(time.perf_counter() - start, 2)
     model.save(m, path)
