@@ -31,6 +31,13 @@ def test_skirt_flares_when_the_hips_turn():
     assert turning[-1, 7] > still[-1, 7] + 0.08
 
 
+def test_a_waist_under_the_floor_is_refused():
+    pose = _rest_pose(20)
+    sunk = pose._replace(root_pos=pose.root_pos - np.array([0.0, 1.2, 0.0]))  # y-up clip
+    with pytest.raises(ValueError, match="waist is under the floor at frame 0"):
+        _frusta(sunk)
+
+
 def test_hem_follows_the_legs_with_lag():
     f = _frusta(_rest_pose(90, hip_swing_from=10))
     fwd = f[:, 3] - f[:, 0]               # hem ahead of the waist, world x (forward)

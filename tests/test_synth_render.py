@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -54,6 +55,38 @@ def test_voxelise_equals_inside_at_centres():
                   frusta=[[0, 0, 0.7, 0.1, 0, 0.3, 0.1, 0.25]])
     ref = body.inside(g, grid.centres().reshape(-1, 3)).reshape(grid.shape)
     np.testing.assert_array_equal(body.voxelise(g, grid), ref)
+
+
+def _ray_cast(rig, c, geometry, rows, cols, near, far, step=0.002):
+    """Oracle silhouette of camera c at pixel centres (rows, cols): does the ray hit a
+    point `body.inside` the geometry, sampled every `step` m between depths near, far."""
+    K, R, t = (np.asarray(a, np.float64) for a in (rig.K[c], rig.R[c], rig.t[c]))
+    pix = np.stack([cols, rows, np.ones_like(cols)], -1).reshape(-1, 3).astype(np.float64)
+    d = pix @ np.linalg.inv(K).T @ R
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    s = np.arange(near, far, step)
+    hit = np.zeros(len(d), bool)
+    for i in range(0, len(d), 400):
+        p = -R.T @ t + d[i:i + 400, None] * s[None, :, None]
+        hit[i:i + 400] = body.inside(geometry, p.reshape(-1, 3)).reshape(p.shape[:2]).any(1)
+    return hit.reshape(rows.shape)
+
+
+def test_frustum_cut_by_the_floor_matches_ray_casting():
+    # A skirt's frustum tilted into the floor: a third of it lies below z = 0.
+    g = _geometry(frusta=[[0, 0, 0.25, 0.6, 0.1, -0.05, 0.15, 0.35]])
+    rig = studio_rig(8)
+    sil = render.silhouettes(rig, g)[0]
+    for c in (0, 3, 6):
+        rows, cols = np.nonzero(sil[c])
+        rows, cols = np.mgrid[rows.min() - 30:rows.max() + 30, cols.min() - 30:cols.max() + 30]
+        depth = np.linalg.norm(rig.centres[c] - np.array([0.3, 0.0, 0.1]))
+        hit = _ray_cast(rig, c, g, rows, cols, depth - 1.0, depth + 1.0).astype(np.uint8)
+        got = sil[c][rows, cols]
+        kernel = np.ones((3, 3), np.uint8)
+        assert got[cv2.erode(hit, kernel) > 0].all(), "pixels inside the cut solid are missing"
+        assert not got[cv2.dilate(hit, kernel) == 0].any(), "pixels outside it are set"
+        assert hit.sum() > 1000
 
 
 @pytest.fixture(scope="module")

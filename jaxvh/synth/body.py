@@ -8,7 +8,12 @@ A body is a union of convex primitives, per frame, in the z-up world (metres):
   {c + M u : |u| <= 1};
 - boxes (feet): centre c and matrix M, the set {c + M u : max |u_i| <= 1};
 - frusta (the skirt): a truncated cone of revolution, closed by its two end discs:
-  waist centre c0, hem centre c1, radii r0 and r1, discs perpendicular to c1 - c0.
+  waist centre c0, hem centre c1, radii r0 and r1, discs perpendicular to c1 - c0,
+  and cut by the floor (z = `FLOOR_Z`): a skirt's cloth rests on the floor where the
+  pendulum would carry it below (kneeling, crawling, lying). The part it would have
+  there lies folded on the floor, a layer thinner than a voxel, which is not modelled.
+  The body's own primitives are left where the clip puts them (they reach a few cm
+  under the floor on the floor-bound clips, where the clip's humanoid was slimmer).
 
 Tight clothing is the body itself. Loose clothing adds a skirt from the waist to below
 the knees. Its axis is a damped pendulum hung at the waist: the hem centre follows the
@@ -34,6 +39,7 @@ from jaxvh.synth import mocap
 from jaxvh.synth.skeleton import JOINT_INDEX as J
 from jaxvh.synth.skeleton import Skeleton
 
+FLOOR_Z = 0.0   # m: the studio floor, the plane that cuts the skirt
 KINDS = ("spheres", "capsules", "ellipsoids", "boxes", "frusta")
 WIDTHS = {"spheres": 4, "capsules": 7, "ellipsoids": 12, "boxes": 12, "frusta": 8}
 """Values per primitive: sphere (centre, r); capsule (a, b, r); ellipsoid / box
@@ -154,7 +160,8 @@ def _unit(v):
 def skirt_frusta(skeleton: Skeleton, shape: BodyShape, skirt: Skirt, positions,
                  rotations, *, fps: float = mocap.FPS, substeps: int = 8) -> np.ndarray:
     """(T, 1, 8) the skirt frustum of each frame (c0, c1, r0, r1), integrated over the
-    sequence from rest at the first frame."""
+    sequence from rest at the first frame (the floor cuts it where it reaches below;
+    ValueError if the waist itself goes under the floor)."""
     for name in Skirt._fields:
         if not (np.isfinite(getattr(skirt, name)) and getattr(skirt, name) >= 0):
             raise ValueError(f"skirt {name} must be a non-negative number, "
@@ -167,6 +174,10 @@ def skirt_frusta(skeleton: Skeleton, shape: BodyShape, skirt: Skirt, positions,
     size = skeleton.segment_scale[J["right_hip"]] * shape.girth
     up = R[:, J["root"], :, 1]                                   # pelvis' up axis, world
     waist = P[:, J["root"]] + skirt.waist_height * size * up
+    if np.any(waist[:, 2] <= FLOOR_Z):
+        t = int(np.argmax(waist[:, 2] <= FLOOR_Z))
+        raise ValueError(f"the skirt's waist is under the floor at frame {t} "
+                         f"(z = {waist[t, 2]:.3f} m): the clip puts the pelvis too low")
     knees = 0.5 * (P[:, J["right_knee"]] + P[:, J["left_knee"]])
     thigh = np.linalg.norm(skeleton.offsets[J["right_knee"]])
     length = skirt.waist_height * size + thigh + skirt.below_knee * size
@@ -256,7 +267,7 @@ def _inside_kind(kind: str, prim, p):
     s = (p - c0) @ a
     d2 = np.sum((p - c0 - s[..., None] * a) ** 2, -1)
     r = r0 + (r1 - r0) * s / L
-    return (s >= 0) & (s <= L) & (d2 <= r * r)
+    return (s >= 0) & (s <= L) & (d2 <= r * r) & (p[..., 2] >= FLOOR_Z)
 
 
 def inside(geometry: Geometry, points, t: int = 0):
@@ -283,7 +294,8 @@ def bounds(kind: str, prim) -> tuple[np.ndarray, np.ndarray]:
     c0, c1, r0, r1 = prim[:3], prim[3:6], prim[6], prim[7]
     a = (c1 - c0) / np.linalg.norm(c1 - c0)
     disc = np.sqrt(np.clip(1 - a * a, 0, 1))
-    return (np.minimum(c0 - r0 * disc, c1 - r1 * disc),
+    lo = np.minimum(c0 - r0 * disc, c1 - r1 * disc)
+    return (np.concatenate([lo[:2], [max(lo[2], FLOOR_Z)]]),
             np.maximum(c0 + r0 * disc, c1 + r1 * disc))
 
 

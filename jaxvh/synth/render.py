@@ -8,8 +8,10 @@ closed form: a sphere seen from a camera centre touches its cone of rays along a
 (centre c - r^2/D^2 (c - e), radius r sqrt(1 - r^2/D^2)); an ellipsoid {c + M u} is the
 affine image of the unit sphere, and tangency is affine-invariant, so its contour is M
 applied to the unit sphere's circle for the viewpoint M^-1 (e - c); a capsule is the
-convex hull of its two end spheres; a frustum the hull of its two end circles; a box
-that of its 8 corners. The hull of `N_CONTOUR` contour points per circle, projected with
+convex hull of its two end spheres; a frustum the hull of its two end circles, and
+where the floor cuts it (`body.FLOOR_Z`) the hull of its generators clipped to the
+floor, the cut solid being convex too; a box that of its 8 corners. The hull of
+`N_CONTOUR` contour points per circle, projected with
 `jaxvh.cameras.project_camera` (in JAX, all frames and cameras at once) and filled by
 OpenCV at 1/256 px sub-pixel precision, is a polygon inscribed in the true outline,
 within r (1 - cos(pi / N)) < 0.05 px of it for outlines up to 40 px of radius and
@@ -31,22 +33,31 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvh.cameras import Rig, project_camera
-from jaxvh.synth.body import KINDS, Geometry
+from jaxvh.synth.body import FLOOR_Z, KINDS, Geometry
 
 N_CONTOUR = 64
 SHIFT = 8  # OpenCV fractional bits of polygon vertices
 
 
-def _circle(centre, normal, radius, n: int):
-    """Points (..., n, 3) on circles of (..., 3) centres, (..., 3) normals, (...,) radii."""
+def _circle_basis(normal):
+    """Two (..., 3) unit vectors spanning the plane perpendicular to (..., 3) normals."""
     normal = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
     helper = np.where(np.abs(normal[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
     e1 = np.cross(normal, helper)
     e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(normal, e1)
-    th = 2 * np.pi * np.arange(n) / n
-    return (centre[..., None, :] + radius[..., None, None]
-            * (np.cos(th)[:, None] * e1[..., None, :] + np.sin(th)[:, None] * e2[..., None, :]))
+    return e1, np.cross(normal, e1)
+
+
+def _circle_at(centre, radius, e1, e2, th):
+    """Points (..., n, 3) at angles th (..., n) on circles centre (..., 3), radius (...,)."""
+    return centre[..., None, :] + radius[..., None, None] * (
+        np.cos(th)[..., None] * e1[..., None, :] + np.sin(th)[..., None] * e2[..., None, :])
+
+
+def _circle(centre, normal, radius, n: int):
+    """Points (..., n, 3) on circles of (..., 3) centres, (..., 3) normals, (...,) radii."""
+    e1, e2 = _circle_basis(normal)
+    return _circle_at(centre, radius, e1, e2, 2 * np.pi * np.arange(n) / n)
 
 
 def _sphere_contour(c, r, e, n):
@@ -57,6 +68,36 @@ def _sphere_contour(c, r, e, n):
         raise ValueError("a camera is inside the body; move the subject or the cameras")
     k = (r[None] ** 2 / d2)
     return _circle(c[None] - k[..., None] * v, v, r[None] * np.sqrt(1 - k), n)
+
+
+def _frustum_contour(g, n: int):
+    """(T, m, 2 n + 4, 3) points whose hull is each frustum (T, m, 8) cut by the floor:
+    the ends of its n generators (waist circle point to hem circle point) clipped to
+    z >= FLOOR_Z, and the points where its two end circles cross the floor. A
+    generator wholly under the floor, or a crossing that is not there, gives the
+    waist centre (inside the cut solid while the waist is above the floor)."""
+    c0, c1, r0, r1 = g[..., :3], g[..., 3:6], g[..., 6], g[..., 7]
+    e1, e2 = _circle_basis(c1 - c0)
+    th = 2 * np.pi * np.arange(n) / n
+    p0, p1 = _circle_at(c0, r0, e1, e2, th), _circle_at(c1, r1, e1, e2, th)
+    z0, z1 = p0[..., 2:] - FLOOR_Z, p1[..., 2:] - FLOOR_Z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cross = p0 + z0 / (z0 - z1) * (p1 - p0)      # where a generator meets the floor
+    waist = c0[..., None, :]
+    under = (z0 < 0) & (z1 < 0)
+    ends = [np.where(under, waist, np.where(z0 < 0, cross, p0)),
+            np.where(under, waist, np.where(z1 < 0, cross, p1))]
+    # Circle point at angle th: z = c_z + r (A cos th + B sin th), A, B = e1_z, e2_z.
+    A, B = e1[..., 2], e2[..., 2]
+    for c, r in ((c0, r0), (c1, r1)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cos_d = (FLOOR_Z - c[..., 2]) / (r * np.hypot(A, B))
+        meets = np.abs(cos_d) <= 1
+        d = np.arccos(np.where(meets, cos_d, 1.0))
+        mid = np.arctan2(B, A)
+        pts = _circle_at(c, r, e1, e2, np.stack([mid - d, mid + d], -1))
+        ends.append(np.where(meets[..., None, None], pts, waist))
+    return np.concatenate(ends, -2)
 
 
 def contour_points(geometry: Geometry, centres, n: int = N_CONTOUR) -> list[np.ndarray]:
@@ -87,9 +128,7 @@ def contour_points(geometry: Geometry, centres, n: int = N_CONTOUR) -> list[np.n
             pts = g[:, :, None, :3] + np.einsum("tmij,nj->tmni", M, s)
             pts = np.broadcast_to(pts[None], (C,) + pts.shape)
         else:
-            a = g[..., 3:6] - g[..., :3]
-            pts = np.concatenate([_circle(g[..., :3], a, g[..., 6], n),
-                                  _circle(g[..., 3:6], a, g[..., 7], n)], -2)
+            pts = _frustum_contour(g, n)
             pts = np.broadcast_to(pts[None], (C,) + pts.shape)
         out.append(pts)
     return out
