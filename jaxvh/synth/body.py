@@ -12,8 +12,8 @@ A body is a union of convex primitives, per frame, in the z-up world (metres):
   and cut by the floor (z = `FLOOR_Z`): a skirt's cloth rests on the floor where the
   pendulum would carry it below (kneeling, crawling, lying). The part it would have
   there lies folded on the floor, a layer thinner than a voxel, which is not modelled.
-  The body's own primitives are left where the clip puts them (they reach a few cm
-  under the floor on the floor-bound clips, where the clip's humanoid was slimmer).
+  The body's own primitives are left where the clip puts them (on the floor-bound
+  clips they reach a few cm under the floor).
 
 Tight clothing is the body itself. Loose clothing adds a skirt from the waist to below
 the knees. Its axis is a damped pendulum hung at the waist: the hem centre follows the
