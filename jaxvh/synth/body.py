@@ -174,8 +174,9 @@ def skirt_frusta(skeleton: Skeleton, shape: BodyShape, skirt: Skirt, positions,
     size = skeleton.segment_scale[J["right_hip"]] * shape.girth
     up = R[:, J["root"], :, 1]                                   # pelvis' up axis, world
     waist = P[:, J["root"]] + skirt.waist_height * size * up
-    if np.any(waist[:, 2] <= FLOOR_Z):
-        t = int(np.argmax(waist[:, 2] <= FLOOR_Z))
+    sunk = np.flatnonzero(waist[:, 2] <= FLOOR_Z)
+    if sunk.size:
+        t = int(sunk[0])
         raise ValueError(f"the skirt's waist is under the floor at frame {t} "
                          f"(z = {waist[t, 2]:.3f} m): the clip puts the pelvis too low")
     knees = 0.5 * (P[:, J["right_knee"]] + P[:, J["left_knee"]])
@@ -295,7 +296,7 @@ def bounds(kind: str, prim) -> tuple[np.ndarray, np.ndarray]:
     a = (c1 - c0) / np.linalg.norm(c1 - c0)
     disc = np.sqrt(np.clip(1 - a * a, 0, 1))
     lo = np.minimum(c0 - r0 * disc, c1 - r1 * disc)
-    return (np.concatenate([lo[:2], [max(lo[2], FLOOR_Z)]]),
+    return (np.maximum(lo, [-np.inf, -np.inf, FLOOR_Z]),   # the floor cuts frusta
             np.maximum(c0 + r0 * disc, c1 + r1 * disc))
 
 
