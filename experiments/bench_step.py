@@ -99,7 +99,8 @@ def main():
     frames = [test.frame_silhouettes(t) for t in range(test.n_frames)]
     h = float(test.subject.height)
     options = dict(method=args.method, n_particles=args.particles, inverse=args.inverse,
-                   likelihood=args.likelihood, mirror_mode=args.mirror_mode == "on")
+                   likelihood=args.likelihood, mirror_mode=args.mirror_mode == "on",
+                   direct_mode=args.direct_mode == "on")
     r8 = bench_rig(m, test.rig, test.grid, frames, h, options, args.repeats, args.batch,
                    train_seq if hulls else None)
     four = list(FOUR_OF_EIGHT)
@@ -108,7 +109,7 @@ def main():
                    evaluate.camera_subset(train_seq, four) if hulls else None)
     result = {"device": str(jax.devices()[0]), "method": args.method, "inverse": args.inverse,
               "likelihood": args.likelihood, "orientation_templates": args.orientation_templates,
-              "mirror_mode": args.mirror_mode,
+              "mirror_mode": args.mirror_mode, "direct_mode": args.direct_mode,
               "particles": args.particles, "image": f"{test.rig.width}x{test.rig.height}",
               "grid_voxels": test.grid.n_voxels, "voxel_mm": test.grid.voxel_size * 1e3,
               "fps_8cam": r8["fps"], "fps_4cam": r4["fps"],
@@ -127,7 +128,7 @@ def main():
                  ("  frames per second, all sequences", r8["batch_fps_total"])]
     report(f"bench_step on {result['device']}: {args.method} (f^-1 {args.inverse}, "
            f"likelihood {args.likelihood}, templates {args.orientation_templates}, "
-           f"mirror mode {args.mirror_mode}), "
+           f"mirror mode {args.mirror_mode}, direct mode {args.direct_mode}), "
            f"{args.particles} particles, "
            f"{result['image']}, {result['grid_voxels']} voxels of {result['voxel_mm']:.0f} mm",
            rows, result, args.json)

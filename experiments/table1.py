@@ -132,8 +132,8 @@ def add_model_folder_options(ap: argparse.ArgumentParser) -> None:
 
 
 def add_tracker_options(ap: argparse.ArgumentParser) -> None:
-    """--orientation-templates and --mirror-mode, what `with_run_options` adds to a
-    tracker, for table1 and the scripts that track as it does."""
+    """--orientation-templates, --mirror-mode and --direct-mode, what `with_run_options`
+    adds to a tracker, for table1 and the scripts that track as it does."""
     ap.add_argument("--orientation-templates", default="training+hull", choices=TEMPLATES,
                     help="what every method's orientation is matched against: the training "
                          "descriptors and the training subject's hulls seen by each rig "
@@ -143,14 +143,20 @@ def add_tracker_options(ap: argparse.ArgumentParser) -> None:
                     help="M4/M5 weigh each particle by a second likelihood mode at the mirror "
                          "image of f^-1 too (on, the default: tracker.with_mirror_mode), or "
                          "not (off, every run before 2026-12-23 16:00)")
+    ap.add_argument("--direct-mode", default="off", choices=("on", "off"),
+                    help="M4/M5 weigh each particle by a likelihood mode at the direct "
+                         "detection too (on: tracker.with_direct_mode), or not (off, the "
+                         "default)")
 
 
 def with_run_options(tr: tracker.Tracker, train_view, args) -> tracker.Tracker:
     """tr with what `add_tracker_options` asks for: the orientation templates of the
-    training subject's view by tr's rig (a Sequence) and the mirror mode."""
+    training subject's view by tr's rig (a Sequence), the mirror and the direct modes."""
     if args.orientation_templates == "training+hull":
         tr = tracker.with_hull_templates(tr, train_view)
-    return tracker.with_mirror_mode(tr) if args.mirror_mode == "on" else tr
+    if args.mirror_mode == "on":
+        tr = tracker.with_mirror_mode(tr)
+    return tracker.with_direct_mode(tr) if args.direct_mode == "on" else tr
 
 
 def subjects_and_cameras(ap: argparse.ArgumentParser, args) -> None:
@@ -494,7 +500,8 @@ def track_tag(args, meth: str, model_digest: str, plan, p) -> str:
          args.orientation_templates]
         + ([values, args.particles, args.filter_seed, args.likelihood]
            if meth in ("M4", "M5") else [])
-        + (["mirror mode"] if args.mirror_mode == "on" and meth in ("M4", "M5") else []),
+        + (["mirror mode"] if args.mirror_mode == "on" and meth in ("M4", "M5") else [])
+        + (["direct mode"] if args.direct_mode == "on" and meth in ("M4", "M5") else []),
         sort_keys=True).encode()).hexdigest()[:8]
 
 
@@ -618,7 +625,7 @@ def run(args) -> dict:
                          "particles": args.particles, "inverse": args.inverse,
                          "likelihood": args.likelihood,
                          "orientation_templates": args.orientation_templates,
-                         "mirror_mode": args.mirror_mode,
+                         "mirror_mode": args.mirror_mode, "direct_mode": args.direct_mode,
                          "dynamics_order": args.dynamics_order,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
@@ -694,7 +701,8 @@ def markdown(result: dict) -> str:
              f"{cfg.get('filter_seed', cfg['seed'])}), "
              f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
              f"width {cfg.get('likelihood', 'fixed')}"
-             f"{', mirror mode' if cfg.get('mirror_mode') in (True, 'on') else ''}, GPDM "
+             f"{', mirror mode' if cfg.get('mirror_mode') in (True, 'on') else ''}"
+             f"{', direct mode' if cfg.get('direct_mode') == 'on' else ''}, GPDM "
              f"dynamics order "
              f"{cfg.get('dynamics_order', 1)}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())

@@ -55,7 +55,11 @@ worse. With `detection_fraction = jump_probability = 0` it is the paper's filter
 Ours, too (`with_mirror_mode`; `make_tracker`'s default): M4/M5's likelihood gets a
 second mode at the mirror image of f^-1 (the training pose nearest the mirrored pose),
 weighted by how well it explains the hull (`mirror_mode`): a silhouette barely tells
-left from right, and where the hull cannot, the dynamics decide.
+left from right, and where the hull cannot, the dynamics decide. And, optionally
+(`with_direct_mode`), a mode at the direct detection: the observation model's optimum
+in the basin of the training pose nearest M1's joint angles (`direct_mode`), weighted
+the same way: where f^-1 lands in another basin of the hull's residual than the
+direct regression points to, both stay in the likelihood.
 
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
 silhouettes, a subject out of view) is a missing observation: it adds no likelihood,
@@ -82,6 +86,7 @@ find the orientation against the training descriptors.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from typing import NamedTuple
 
@@ -117,7 +122,8 @@ class Tracker(eqx.Module):
     descriptors the orientation is matched against, None for the model's training
     descriptors, see `with_hull_templates`; mirror_partners: (N, d) the latent point of
     each training point's mirror-image pose, None for no mirror mode, see
-    `with_mirror_mode`)."""
+    `with_mirror_mode`; direct_mode: whether M4/M5's likelihood has a mode at the
+    direct detection, see `with_direct_mode`)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -133,6 +139,7 @@ class Tracker(eqx.Module):
     likelihood: str = eqx.field(static=True, default="adaptive")
     templates: jax.Array | None = None
     mirror_partners: jax.Array | None = None
+    direct_mode: bool = eqx.field(static=True, default=False)
 
     @property
     def n_candidates(self) -> int:
@@ -272,7 +279,8 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
                  min_surface: int = 50,
                  orientation: str = "training", inverse: str = "refined",
                  likelihood: str = "adaptive", sample_silhouettes=None, templates_from=None,
-                 mirror_mode: bool = True, **plan_options) -> Tracker:
+                 mirror_mode: bool = True, direct_mode: bool = False,
+                 **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
     sample_silhouettes: frames (each (C, H, W) bool) to size the carving's fixed cell
@@ -280,7 +288,8 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
     templates_from: the training subject seen by `rig` (a `jaxvh.synth.Sequence`), whose
     hulls the orientation is matched against too (`with_hull_templates`); mirror_mode
     (default): M4/M5 weigh each particle by a second likelihood mode at the mirror image
-    of f^-1 too (`with_mirror_mode`; chosen on validation subjects, see the README)."""
+    of f^-1 too (`with_mirror_mode`; chosen on validation subjects, see the README);
+    direct_mode: and by one at the direct detection (`with_direct_mode`)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if orientation not in ORIENTATIONS:
@@ -301,6 +310,8 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
         tracker = with_hull_templates(tracker, templates_from)
     if mirror_mode:
         tracker = with_mirror_mode(tracker)
+    if direct_mode:
+        tracker = with_direct_mode(tracker)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -375,23 +386,50 @@ def with_mirror_mode(tracker: Tracker) -> Tracker:
     return dataclasses.replace(tracker, mirror_partners=X[partner])
 
 
-def mirror_mode(tracker: Tracker, params: TrackerParams, v, x_in):
-    """The second likelihood mode of M4/M5 at the mirror image of f^-1(v) = x_in (d,):
-    (b (d,), log weight ()). b is the mirror partner of x_in's nearest training point
-    (`with_mirror_mode`) plus x_in's offset from that point. Its weight beside x_in is
+def with_direct_mode(tracker: Tracker) -> Tracker:
+    """The same tracker with the direct mode (`direct_mode`) in M4/M5's likelihood."""
+    return dataclasses.replace(tracker, direct_mode=True)
+
+
+def mode_weight(tracker: Tracker, params: TrackerParams, v, x_in, b):
+    """log weight () of a second likelihood mode at b (d,) beside f^-1(v) = x_in (d,):
     the observation model's evidence at the scale of the adaptive width,
     exp(-(r_b - r_a) / (2 nu_scale s^2)) with r = |W (v - mu_V(.))|^2 and s^2 = r_a /
     (D - d) (the quadratic expansion of r about x_in that `likelihood_width` rests
-    on), at most 1: where the hull tells a pose from its mirror image the mode
-    vanishes, where it does not the dynamics decide between them."""
+    on), at most 1: a mode that explains the hull worse than f^-1 vanishes, one that
+    explains it as well leaves the choice to the dynamics."""
     g = tracker.model.gpdm
-    X = tracker.model.train_latent
-    near = jnp.argmin(jnp.sum((X - x_in) ** 2, 1))
-    b = tracker.mirror_partners[near] + (x_in - X[near])
     r_a, r_b = (jnp.sum(gpdm.weighted_residual(g, x, v) ** 2) for x in (x_in, b))
     D, d = v.shape[0], x_in.shape[0]
     log_w = -(r_b - r_a) * (D - d) / (2 * params.nu_scale * r_a + 1e-30)
-    return b, jnp.minimum(jnp.where(jnp.isfinite(log_w), log_w, -jnp.inf), 0.0)
+    return jnp.minimum(jnp.where(jnp.isfinite(log_w), log_w, -jnp.inf), 0.0)
+
+
+def mirror_mode(tracker: Tracker, params: TrackerParams, v, x_in):
+    """The likelihood mode of M4/M5 at the mirror image of f^-1(v) = x_in (d,): (b (d,),
+    log weight () by `mode_weight`). b is the mirror partner of x_in's nearest training
+    point (`with_mirror_mode`) plus x_in's offset from that point: where the hull tells
+    a pose from its mirror image the mode vanishes, where it does not the dynamics
+    decide between them."""
+    X = tracker.model.train_latent
+    near = jnp.argmin(jnp.sum((X - x_in) ** 2, 1))
+    b = tracker.mirror_partners[near] + (x_in - X[near])
+    return b, mode_weight(tracker, params, v, x_in, b)
+
+
+def direct_mode(tracker: Tracker, params: TrackerParams, v, x_in):
+    """The likelihood mode of M4/M5 at the direct detection of v (D,): (c (d,), log weight
+    () by `mode_weight` beside f^-1(v) = x_in (d,)). c is the latent point of the
+    training pose nearest M1's joint angles of v (the direct RVM), refined on v
+    (`gpdm.invert`): the observation model's optimum in that pose's basin. The hull's
+    residual has several basins, and f^-1, started from the inverse RVM, may settle
+    in another (on a crawl, the legs' phase half a cycle on); where c explains the
+    hull nearly as well, the dynamics decide between the two."""
+    m = tracker.model
+    angles, _ = rvm.predict(m.direct_map, v)
+    near = jnp.argmin(jnp.sum((m.train_joint_angles - angles) ** 2, 1))
+    c = gpdm.invert(m.gpdm, v, m.train_latent[near])
+    return c, mode_weight(tracker, params, v, x_in, c)
 
 
 def estimate_body_height(tracker: Tracker, silhouettes_frames) -> float:
@@ -605,26 +643,25 @@ def visual_hull_constraint(v, f, c, c_in, penalty_const):
 
 
 def log_likelihood(model: Model, params: TrackerParams, method: str, v, x_rvm, x_in, nu,
-                   particles, mirror=None):
+                   particles, modes=()):
     """log of (6) up to a constant, (P,), of particles (P, d) given the hull's descriptor
     v (D,), the RVM's f^-1 of it x_rvm (d,), f^-1 of it x_in (d,) and the width nu ().
 
     M4: -|x_in - x_i|^2 / nu + log c(x_i). M5: x_in replaced by f^-1 of each particle's
     carved descriptor (9) (the RVM's, shifted by what the refinement moved x_in; no
-    shift with inverse="rvm"), and - log P_i (8). mirror: (b (d,), log weight ()) of
-    `mirror_mode`, or None; with it the Gaussian term is the mixture of the one at
-    x_in (x^theta_i) and, with that weight, the same at b (x^theta_i + b - x_in)."""
+    shift with inverse="rvm"), and - log P_i (8). modes: pairs (b (d,), log weight ())
+    of `mirror_mode` and `direct_mode`; with them the Gaussian term is the mixture of
+    the one at x_in (x^theta_i) and, with each weight, the same at each b (x^theta_i +
+    b - x_in)."""
     if method not in ("M4", "M5"):
         raise ValueError(f"only M4 and M5 weigh particles, got method {method!r}")
     f, c = particle_descriptors(model, particles, params.w_particle)
 
-    def fit(x_theta):   # -|x^theta_i - x_i|^2 / nu, with the mirror mode when given
-        near = -jnp.sum((x_theta - particles) ** 2, 1) / nu
-        if mirror is None:
-            return near
-        b, log_w = mirror
-        return jnp.logaddexp(near, log_w - jnp.sum((x_theta + (b - x_in) - particles) ** 2,
-                                                   1) / nu)
+    def fit(x_theta):   # -|x^theta_i - x_i|^2 / nu, mixed with the modes'
+        terms = [-jnp.sum((x_theta - particles) ** 2, 1) / nu]
+        terms += [log_w - jnp.sum((x_theta + (b - x_in) - particles) ** 2, 1) / nu
+                  for b, log_w in modes]
+        return functools.reduce(jnp.logaddexp, terms)
 
     if method == "M4":
         return fit(x_in) + jnp.log(c + 1e-30)
@@ -699,10 +736,11 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     if tracker.method in ("M4", "M5"):
         nu = likelihood_width(tracker, params, v, x_in)
         particles, history, log_ratio = propose(model, params, state, k_seed, x_in, valid)
-        mirror = (None if tracker.mirror_partners is None
-                  else mirror_mode(tracker, params, v, x_in))
+        modes = tuple(mode(tracker, params, v, x_in) for mode, on in (
+            (mirror_mode, tracker.mirror_partners is not None),
+            (direct_mode, tracker.direct_mode)) if on)
         loglik = log_likelihood(model, params, tracker.method, v, x_rvm, x_in, nu, particles,
-                                mirror)
+                                modes)
         log_w = log_ratio + jnp.where(valid, loglik, 0.0)
         log_w = log_w - jax.scipy.special.logsumexp(log_w)
         weights = jnp.exp(log_w)

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.special
 from jax.test_util import check_grads
 
 from jaxvh import gpdm, model, rvm, synth, tracker
@@ -660,8 +661,8 @@ def test_mirror_mode_likelihood_is_the_mixture_of_both_modes(trained):
     for log_weight in (log_w, jnp.float32(-0.5)):   # the hull's own weight and a strong one
         m4, m5, m5_alone = (np.asarray(tracker.log_likelihood(
             m, params, meth, v, x_rvm, x_in, nu, particles, mirror))
-            for meth, mirror in (("M4", (b, log_weight)), ("M5", (b, log_weight)),
-                                 ("M5", None)))
+            for meth, mirror in (("M4", ((b, log_weight),)), ("M5", ((b, log_weight),)),
+                                 ("M5", ())))
         mixture = np.logaddexp(-sq(x_in) / 0.05, float(log_weight) - sq(b) / 0.05)
         np.testing.assert_allclose(m4, mixture + np.log(c), rtol=1e-4, atol=1e-3)
         log_penalty = m5_alone - (-sq(x_in) / 0.05 + np.log(c))
@@ -669,14 +670,46 @@ def test_mirror_mode_likelihood_is_the_mixture_of_both_modes(trained):
     assert np.abs(m4 - (-sq(x_in) / 0.05 + np.log(c))).max() > 0.1   # the mode matters
 
 
-def test_mirror_mode_tracks_without_nan_and_differs(trained, test_seq):
+@pytest.mark.parametrize("option", ["mirror_mode", "direct_mode"])
+def test_a_likelihood_mode_tracks_without_nan_and_differs(trained, test_seq, option):
     _, m, _ = trained
     frames = [test_seq.frame_silhouettes(t) for t in range(test_seq.n_frames)]
     est = {}
-    for mirror in (False, True):
+    for on in (False, True):
         tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
                                   body_height=test_seq.subject.height, n_particles=64,
-                                  mirror_mode=mirror)
-        est[mirror] = _run(tr, tracker.default_params(), test_seq, frames)
+                                  **{"mirror_mode": False, option: on})
+        est[on] = _run(tr, tracker.default_params(), test_seq, frames)
     assert np.all(np.isfinite(est[True].joint_angles)) and est[True].valid.all()
     assert np.abs(est[True].joint_angles - est[False].joint_angles).max() > 1e-3
+
+
+def test_direct_mode_is_the_residuals_optimum_from_the_direct_detections_pose(trained):
+    """The mode is `gpdm.invert` (tested against scipy's least squares) started at the
+    latent point of the training pose nearest M1's angles, found by numpy, and its
+    residual is no worse than there; its weight is `mode_weight`'s formula by numpy.
+    The three-mode likelihood is scipy's logsumexp of the Gaussian terms."""
+    seq, m, _ = trained
+    tr = tracker.make_tracker(m, seq.rig, seq.grid, mirror_mode=True, direct_mode=True)
+    particles, v, x_rvm, x_in, params = _likelihood_inputs(m, 40, 0.97, 5)
+    c, log_w = tracker.direct_mode(tr, params, v, x_in)
+    angles = np.asarray(rvm.predict(m.direct_map, v)[0])
+    A, X = np.asarray(m.train_joint_angles), np.asarray(m.train_latent)
+    start = X[np.argmin(np.sum((A - angles) ** 2, 1))]
+    W = np.exp(np.asarray(m.gpdm.log_w, np.float64))
+    res = lambda x: W * (np.asarray(v) - np.asarray(gpdm.mu_V(m.gpdm, jnp.asarray(x, jnp.float32))))
+    np.testing.assert_allclose(c, gpdm.invert(m.gpdm, v, jnp.asarray(start)), atol=1e-6)
+    r = lambda x: np.sum(res(x) ** 2)
+    assert r(c) < r(start) and np.linalg.norm(c - start) > 1e-3   # it moved, downhill
+    D, d = v.shape[0], m.latent_dim
+    np.testing.assert_allclose(log_w, min(-(r(c) - r(x_in)) * (D - d) / (2 * 15.0 * r(x_in)),
+                                          0.0), rtol=1e-3, atol=1e-3)
+    b, _ = tracker.mirror_mode(tr, params, v, x_in)
+    modes = ((b, jnp.float32(-0.3)), (c, jnp.float32(-0.7)))
+    got = np.asarray(tracker.log_likelihood(m, params, "M4", v, x_rvm, x_in, jnp.float32(0.05),
+                                            particles, modes))
+    sq = lambda x: np.sum((np.asarray(x) - np.asarray(particles)) ** 2, 1)
+    s2 = np.exp(-np.asarray(jax.vmap(lambda x: gpdm.sigma2_V(m.gpdm, x))(particles)))
+    terms = np.stack([-sq(x_in) / 0.05, -0.3 - sq(b) / 0.05, -0.7 - sq(c) / 0.05])
+    np.testing.assert_allclose(got, scipy.special.logsumexp(terms, 0) + np.log(s2),
+                               rtol=1e-4, atol=1e-3)
