@@ -11,7 +11,7 @@ hulls seen by each rig (`--orientation-templates training+hull`, as `jaxvh demo`
 
     python experiments/bench_step.py [--model FILE] [--inverse refined|rvm]
         [--likelihood adaptive|fixed] [--orientation-templates training+hull|training]
-        [--mirror-mode on|off]
+        [--mirror-mode on|off] [--direct-mode on|off]
         [--repeats 30] [--batch 4] [--json]
 """
 

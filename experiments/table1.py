@@ -5,7 +5,7 @@
         [--train-subject-from FIELD=SEED,...] [--filter-seed S] [--out table1]
         [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
         [--params process_noise=0.2,...] [--w-input-choices 0.1,1e6]
-        [--validation-subjects 6,7] [--mirror-mode on|off]
+        [--validation-subjects 6,7] [--mirror-mode on|off] [--direct-mode on|off]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
@@ -143,10 +143,10 @@ def add_tracker_options(ap: argparse.ArgumentParser) -> None:
                     help="M4/M5 weigh each particle by a second likelihood mode at the mirror "
                          "image of f^-1 too (on, the default: tracker.with_mirror_mode), or "
                          "not (off, every run before 2026-12-23 16:00)")
-    ap.add_argument("--direct-mode", default="off", choices=("on", "off"),
+    ap.add_argument("--direct-mode", default="on", choices=("on", "off"),
                     help="M4/M5 weigh each particle by a likelihood mode at the direct "
-                         "detection too (on: tracker.with_direct_mode), or not (off, the "
-                         "default)")
+                         "detection too (on, the default: tracker.with_direct_mode), or not "
+                         "(off, every run before 2026-12-24 10:00)")
 
 
 def with_run_options(tr: tracker.Tracker, train_view, args) -> tracker.Tracker:

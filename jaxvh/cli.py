@@ -155,6 +155,8 @@ def track(
     mirror_mode: bool = typer.Option(
         True, help="M4/M5: a second likelihood mode at the mirror image of f^-1 "
                    "(README, Mirror mode)"),
+    direct_mode: bool = typer.Option(
+        True, help="M4/M5: a likelihood mode at the direct detection (README, Direct mode)"),
     out: Path = typer.Option(Path("track.npz"), help="output: per-frame results (.npz)"),
 ) -> None:
     """Track a sequence: per-frame joint angles and orientation (and errors vs ground truth)."""
@@ -188,7 +190,8 @@ def track(
                                   inverse=inverse, likelihood=likelihood,
                                   max_gap=tracker.MAX_GAP if max_gap is None else max_gap,
                                   sample_silhouettes=(seq.frame_silhouettes(t) for t in spread),
-                                  templates_from=template_seq, mirror_mode=mirror_mode)
+                                  templates_from=template_seq, mirror_mode=mirror_mode,
+                                  direct_mode=direct_mode)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     if body_height <= 0:

@@ -55,11 +55,12 @@ worse. With `detection_fraction = jump_probability = 0` it is the paper's filter
 Ours, too (`with_mirror_mode`; `make_tracker`'s default): M4/M5's likelihood gets a
 second mode at the mirror image of f^-1 (the training pose nearest the mirrored pose),
 weighted by how well it explains the hull (`mirror_mode`): a silhouette barely tells
-left from right, and where the hull cannot, the dynamics decide. And, optionally
-(`with_direct_mode`), a mode at the direct detection: the observation model's optimum
-in the basin of the training pose nearest M1's joint angles (`direct_mode`), weighted
-the same way: where f^-1 lands in another basin of the hull's residual than the
-direct regression points to, both stay in the likelihood.
+left from right, and where the hull cannot, the dynamics decide. And
+(`with_direct_mode`, also `make_tracker`'s default) a mode at the direct detection:
+the observation model's optimum in the basin of the training pose nearest M1's joint
+angles (`direct_mode`), weighted the same way: where f^-1 lands in another basin of
+the hull's residual than the direct regression points to, both stay in the
+likelihood.
 
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
 silhouettes, a subject out of view) is a missing observation: it adds no likelihood,
@@ -279,7 +280,7 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
                  min_surface: int = 50,
                  orientation: str = "training", inverse: str = "refined",
                  likelihood: str = "adaptive", sample_silhouettes=None, templates_from=None,
-                 mirror_mode: bool = True, direct_mode: bool = False,
+                 mirror_mode: bool = True, direct_mode: bool = True,
                  **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
@@ -289,7 +290,8 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
     hulls the orientation is matched against too (`with_hull_templates`); mirror_mode
     (default): M4/M5 weigh each particle by a second likelihood mode at the mirror image
     of f^-1 too (`with_mirror_mode`; chosen on validation subjects, see the README);
-    direct_mode: and by one at the direct detection (`with_direct_mode`)."""
+    direct_mode (default): and by one at the direct detection (`with_direct_mode`; chosen
+    on validation subjects too)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if orientation not in ORIENTATIONS:
