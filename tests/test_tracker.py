@@ -660,9 +660,9 @@ def test_mirror_mode_likelihood_is_the_mixture_of_both_modes(trained):
     sq = lambda x: np.sum((np.asarray(x) - np.asarray(particles)) ** 2, 1)
     for log_weight in (log_w, jnp.float32(-0.5)):   # the hull's own weight and a strong one
         m4, m5, m5_alone = (np.asarray(tracker.log_likelihood(
-            m, params, meth, v, x_rvm, x_in, nu, particles, mirror))
-            for meth, mirror in (("M4", ((b, log_weight),)), ("M5", ((b, log_weight),)),
-                                 ("M5", ())))
+            m, params, meth, v, x_rvm, x_in, nu, particles, modes))
+            for meth, modes in (("M4", ((b, log_weight),)), ("M5", ((b, log_weight),)),
+                                ("M5", ())))
         mixture = np.logaddexp(-sq(x_in) / 0.05, float(log_weight) - sq(b) / 0.05)
         np.testing.assert_allclose(m4, mixture + np.log(c), rtol=1e-4, atol=1e-3)
         log_penalty = m5_alone - (-sq(x_in) / 0.05 + np.log(c))
@@ -678,7 +678,7 @@ def test_a_likelihood_mode_tracks_without_nan_and_differs(trained, test_seq, opt
     for on in (False, True):
         tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
                                   body_height=test_seq.subject.height, n_particles=64,
-                                  **{"mirror_mode": False, option: on})
+                                  **{"mirror_mode": False, "direct_mode": False, option: on})
         est[on] = _run(tr, tracker.default_params(), test_seq, frames)
     assert np.all(np.isfinite(est[True].joint_angles)) and est[True].valid.all()
     assert np.abs(est[True].joint_angles - est[False].joint_angles).max() > 1e-3
@@ -709,7 +709,7 @@ def test_direct_mode_is_the_residuals_optimum_from_the_direct_detections_pose(tr
     got = np.asarray(tracker.log_likelihood(m, params, "M4", v, x_rvm, x_in, jnp.float32(0.05),
                                             particles, modes))
     sq = lambda x: np.sum((np.asarray(x) - np.asarray(particles)) ** 2, 1)
-    s2 = np.exp(-np.asarray(jax.vmap(lambda x: gpdm.sigma2_V(m.gpdm, x))(particles)))
+    reliability = np.exp(-np.asarray(jax.vmap(lambda x: gpdm.sigma2_V(m.gpdm, x))(particles)))
     terms = np.stack([-sq(x_in) / 0.05, -0.3 - sq(b) / 0.05, -0.7 - sq(c) / 0.05])
-    np.testing.assert_allclose(got, scipy.special.logsumexp(terms, 0) + np.log(s2),
+    np.testing.assert_allclose(got, scipy.special.logsumexp(terms, 0) + np.log(reliability),
                                rtol=1e-4, atol=1e-3)
