@@ -5,7 +5,8 @@
         [--train-subject-from FIELD=SEED,...] [--filter-seed S] [--out table1]
         [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
         [--params process_noise=0.2,...] [--w-input-choices 0.1,1e6]
-        [--validation-subjects 6,7] [--mirror-mode on|off] [--direct-mode on|off]
+        [--start-choices rvm,direct] [--validation-subjects 6,7]
+        [--mirror-mode on|off] [--direct-mode on|off]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
@@ -19,8 +20,10 @@ camera count (tracks cached in OUT/tracks/ under a tag of their settings and of 
 jaxvh source, so an interrupted run resumes and changed code tracks again). Errors are
 means over the subjects of each sequence's RMS (and geodesic) error. Before the test subjects, M5
 tracks the validation subjects (6 and 7) with each of `--w-input-choices` (0.1 carves
-as (9), 1e6 leaves the penalty (8) alone), and per camera count the value of lowest
-mean error tracks the test subjects.
+as (9), 1e6 leaves the penalty (8) alone) and each of `--start-choices` (f^-1 refined
+from the inverse RVM's prediction, or from the direct detection's training pose:
+`tracker.with_start`), and per camera count the pair of lowest mean error tracks the
+test subjects (the start M4's too).
 
 Diagnostics, every `--diagnose-every`-th frame of each test sequence, to explain the
 ordering: the phantom volume ratio (visual hull voxels / refined voxels), and the
@@ -73,6 +76,10 @@ PAPER_MOTIONS = ("dance", "exercise", "walking")
 # or 1e6, where c_in = exp(-sigma_V^2 / w) >= 1 - 1e-6 and (9) moves no radius by more
 # than 1e-6 of its gap: the penalty (8) alone.
 W_INPUT_CHOICES = (float(tracker.default_params().w_input), 1e6)
+# M4/M5's start of f^-1, chosen per cell with w_input: the inverse RVM's prediction, or
+# the direct detection's training pose (validation subjects 6-7 of the 15 clips:
+# neither start errs less everywhere, see the README's Table 1 notes).
+START_CHOICES = tracker.STARTS
 TIGHT = ("exercise",)
 TEMPLATES = ("training", "training+hull")
 # Per-cell tables: the mean over the test subjects of their per-subject values.
@@ -212,8 +219,13 @@ def parse_args(argv):
                     help="M5's w_input per cell: of these, the one of lowest error on the "
                          "validation subjects (default 0.1,1e6: the carving (9), or none; "
                          "--params w_input=W alone if it sets one)")
+    ap.add_argument("--start-choices", default=",".join(START_CHOICES),
+                    help="M4/M5's start of f^-1 per cell (tracker.with_start), chosen with "
+                         "M5's w_input on the validation subjects (default rvm,direct; "
+                         "rvm alone before 2026-12-24 14:00)")
     ap.add_argument("--validation-subjects", default="6,7",
-                    help="the subjects that choose M5's w_input (never test subjects)")
+                    help="the subjects that choose M5's w_input and the start (never test "
+                         "subjects)")
     ap.add_argument("--dynamics-order", default="auto", type=model.dynamics_order,
                     help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
                          "or auto (default): the better fit of the two")
@@ -253,14 +265,19 @@ def parse_args(argv):
         ap.error("--w-input-choices must be numbers and --validation-subjects integers")
     if not a.w_input_choices or min(a.w_input_choices) <= 0:
         ap.error(f"--w-input-choices must be positive numbers, got {a.w_input_choices}")
+    a.start_choices = [st for st in a.start_choices.split(",") if st]
+    if not a.start_choices or set(a.start_choices) - set(tracker.STARTS):
+        ap.error(f"--start-choices must be some of {','.join(tracker.STARTS)}, got "
+                 f"{a.start_choices}")
     test = range(a.first_subject, a.first_subject + a.subjects)
-    if len(a.w_input_choices) > 1 and "M5" in a.methods:
+    if len(a.w_input_choices) * len(a.start_choices) > 1 and "M5" in a.methods:
         if not a.validation_subjects or min(a.validation_subjects) < 1:
             ap.error("--validation-subjects must be subject numbers >= 1")
         if set(test) & set(a.validation_subjects):
             ap.error(f"the validation subjects {a.validation_subjects} overlap the test "
                      f"subjects {test.start}..{test.stop - 1}: pass other "
-                     "--validation-subjects, or one --w-input-choices value")
+                     "--validation-subjects, or one --w-input-choices value and one "
+                     "--start-choices value")
     return a
 
 
@@ -487,11 +504,11 @@ def source_digest(root: Path = Path(jaxvh.__file__).parent) -> str:
     return h.hexdigest()[:8]
 
 
-def track_tag(args, meth: str, model_digest: str, plan, p) -> str:
+def track_tag(args, meth: str, model_digest: str, plan, p, start: str = "rvm") -> str:
     """The cache tag of a track: what it depends on, the jaxvh source, the model file
     and the carving lists' sizes, f^-1, the orientation's rival parameters and
-    templates, and for M4/M5 the particles and the hyperparameters' values p (the
-    detection methods use neither)."""
+    templates, and for M4/M5 the particles, the hyperparameters' values p and f^-1's
+    start (the detection methods use none of them)."""
     values = {k: float(v) for k, v in p._asdict().items()}
     rival = [values["rival_decay"], values["rival_margin"]]
     return hashlib.sha1(json.dumps(
@@ -501,7 +518,8 @@ def track_tag(args, meth: str, model_digest: str, plan, p) -> str:
         + ([values, args.particles, args.filter_seed, args.likelihood]
            if meth in ("M4", "M5") else [])
         + (["mirror mode"] if args.mirror_mode == "on" and meth in ("M4", "M5") else [])
-        + (["direct mode"] if args.direct_mode == "on" and meth in ("M4", "M5") else []),
+        + (["direct mode"] if args.direct_mode == "on" and meth in ("M4", "M5") else [])
+        + ([f"start {start}"] if start != "rvm" and meth in ("M4", "M5") else []),
         sort_keys=True).encode()).hexdigest()[:8]
 
 
@@ -528,45 +546,47 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                                 train_views[c], args)
             for c in args.cameras}
 
-    def tag(c, s, meth, p):
+    def tag(c, s, meth, p, start):
         return (f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
-                f"{track_tag(args, meth, model_digest, plans[c], p)}")
+                f"{track_tag(args, meth, model_digest, plans[c], p, start)}")
 
     def subject_tracks(s, jobs, need_views=False):
         """Subject s's tracks {name: result} of jobs {name: (cameras, method,
-        params)}, rendering the subject only when a track is not cached (or
-        need_views); (tracks, views or None)."""
+        params, f^-1's start)}, rendering the subject only when a track is not cached
+        (or need_views); (tracks, views or None)."""
         views = None
-        if need_views or not all((out / "tracks" / f"{tag(c, s, meth, p)}.npz").is_file()
-                                 for c, meth, p in jobs.values()):
+        if need_views or not all((out / "tracks" / f"{tag(c, s, *job)}.npz").is_file()
+                                 for c, *job in jobs.values()):
             views = studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
         key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
         tracks = {}
-        for name, (c, meth, p) in jobs.items():
+        for name, (c, meth, p, start) in jobs.items():
             height = views[c].subject.height if views else 1.0   # unused when cached
-            tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height))
-            tracks[name] = track_cached(out, tag(c, s, meth, p), tr, p, key,
+            tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height),
+                                     start=start)
+            tracks[name] = track_cached(out, tag(c, s, meth, p, start), tr, p, key,
                                         views[c] if views else None)
         return tracks, views
 
-    # M5's w_input per camera count: the choice of lowest mean RMS error over the
-    # validation subjects (the first on a tie).
+    # Per camera count, M5's w_input and M4/M5's start of f^-1: the pair of lowest mean
+    # RMS error of M5 over the validation subjects (the first on a tie).
     with_w = lambda w: params._replace(w_input=jnp.float32(w))
-    w_input = {c: args.w_input_choices[0] for c in args.cameras}
+    choices = [(w, start) for start in args.start_choices for w in args.w_input_choices]
+    label = lambda w, start: f"{w:g}" + (f"/{start}" if len(args.start_choices) > 1 else "")
+    chosen = {c: choices[0] for c in args.cameras}
     errors = {c: {} for c in args.cameras}
-    if "M5" in args.methods and len(args.w_input_choices) > 1:
-        errors = {c: {w: [] for w in args.w_input_choices} for c in args.cameras}
+    if "M5" in args.methods and len(choices) > 1:
+        errors = {c: {ch: [] for ch in choices} for c in args.cameras}
         for s in tqdm(args.validation_subjects, desc=f"{motion} validation subjects"):
-            tracks, _ = subject_tracks(s, {(c, w): (c, "M5", with_w(w))
-                                           for c in args.cameras
-                                           for w in args.w_input_choices})
-            for (c, w), res in tracks.items():
-                errors[c][w].append(sequence_rms(res))
-        w_input = {c: min(args.w_input_choices, key=lambda w: np.mean(errors[c][w]))
-                   for c in args.cameras}
+            tracks, _ = subject_tracks(s, {(c, ch): (c, "M5", with_w(ch[0]), ch[1])
+                                           for c in args.cameras for ch in choices})
+            for (c, ch), res in tracks.items():
+                errors[c][ch].append(sequence_rms(res))
+        chosen = {c: min(choices, key=lambda ch: np.mean(errors[c][ch])) for c in args.cameras}
     result["w_input"][motion] = {
-        str(c): {"chosen": w_input[c],
-                 "validation_rms_deg": {f"{w:g}": float(np.mean(e)) for w, e in errors[c].items()}}
+        str(c): {"chosen": chosen[c][0], "start": chosen[c][1],
+                 "validation_rms_deg": {label(*ch): float(np.mean(e))
+                                        for ch, e in errors[c].items()}}
         for c in args.cameras}
     per = {str(c): {meth: [] for meth in args.methods} for c in args.cameras}
     diags = []
@@ -578,7 +598,8 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                                       f"{args.diagnose_every}-{model_digest}-"
                                       f"{args.inverse}.json")
         tracks, views = subject_tracks(
-            s, {(c, meth): (c, meth, with_w(w_input[c]) if meth == "M5" else params)
+            s, {(c, meth): (c, meth, with_w(chosen[c][0]) if meth == "M5" else params,
+                            chosen[c][1] if meth in ("M4", "M5") else "rvm")
                 for c in args.cameras for meth in args.methods},
             need_views=bool(args.diagnose_every) and not diag_path.is_file())
         for (c, meth), res in tracks.items():
@@ -630,6 +651,7 @@ def run(args) -> dict:
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
                          "w_input_choices": args.w_input_choices,
+                         "start_choices": args.start_choices,
                          "validation_subjects": args.validation_subjects,
                          "body_height": "the test subject's (given)",
                          "clothing": {mo: "tight" if mo in TIGHT else "loose"
@@ -749,10 +771,11 @@ def markdown(result: dict) -> str:
     chosen = {f"{mo}/{c}": w for mo, byc in result.get("w_input", {}).items()
               for c, w in byc.items() if w["validation_rms_deg"]}
     if chosen:
-        lines += ["", "## M5's w_input per cell, chosen on validation subjects "
-                  + ", ".join(map(str, cfg["validation_subjects"])), "",
-                  "| cell | chosen | validation RMS error per w_input (deg) |", "|---|---|---|"]
-        lines += [f"| {cell} | {w['chosen']:g} | "
+        lines += ["", "## M5's w_input (and M4/M5's start) per cell, chosen on validation "
+                  "subjects " + ", ".join(map(str, cfg["validation_subjects"])), "",
+                  "| cell | chosen | validation RMS error per choice (deg) |", "|---|---|---|"]
+        lines += [f"| {cell} | {w['chosen']:g}" + (f" / {w['start']}" if "start" in w else "")
+                  + " | "
                   + ", ".join(f"{k}: {v:.2f}" for k, v in w["validation_rms_deg"].items()) + " |"
                   for cell, w in chosen.items()]
     overflow = {f"{mo}/{c}": sum(r["overflow"] for r in byc[cfg["methods"][0]])

@@ -60,7 +60,9 @@ left from right, and where the hull cannot, the dynamics decide. And
 the observation model's optimum in the basin of the training pose nearest M1's joint
 angles (`direct_mode`), weighted the same way: where f^-1 lands in another basin of
 the hull's residual than the direct regression points to, both stay in the
-likelihood.
+likelihood. With `start="direct"` (`with_start`) the two swap roles: M4/M5's f^-1 is
+the refinement from the direct detection's training pose, and the direct mode sits at
+the one from the inverse RVM's prediction (`tracker_input`).
 
 Degenerate frames: a hull with fewer than `min_surface` surface voxels (empty
 silhouettes, a subject out of view) is a missing observation: it adds no likelihood,
@@ -105,6 +107,7 @@ from jaxvh.synth import mocap
 METHODS = ("M1", "M2", "M3", "M4", "M5")
 ORIENTATIONS = ("training", "particles")
 INVERSES = ("refined", "rvm")
+STARTS = ("rvm", "direct")
 LIKELIHOODS = ("adaptive", "fixed")
 MIN_LIKELIHOOD_WIDTH = 1e-4  # floor of the adaptive nu_t, latent units^2 (a hull explained exactly)
 # Unusable frames in a row the dynamics bridge (Degenerate frames, above): of 1, 3, 5
@@ -124,7 +127,8 @@ class Tracker(eqx.Module):
     descriptors, see `with_hull_templates`; mirror_partners: (N, d) the latent point of
     each training point's mirror-image pose, None for no mirror mode, see
     `with_mirror_mode`; direct_mode: whether M4/M5's likelihood has a mode at the
-    direct detection, see `with_direct_mode`)."""
+    direct detection, see `with_direct_mode`; start: where M4/M5's refinement of
+    f^-1 starts, one of STARTS, see `tracker_input`)."""
 
     model: Model
     plan: carve.CarvePlan
@@ -141,6 +145,7 @@ class Tracker(eqx.Module):
     templates: jax.Array | None = None
     mirror_partners: jax.Array | None = None
     direct_mode: bool = eqx.field(static=True, default=False)
+    start: str = eqx.field(static=True, default="rvm")
 
     @property
     def n_candidates(self) -> int:
@@ -280,7 +285,7 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
                  min_surface: int = 50,
                  orientation: str = "training", inverse: str = "refined",
                  likelihood: str = "adaptive", sample_silhouettes=None, templates_from=None,
-                 mirror_mode: bool = True, direct_mode: bool = True,
+                 mirror_mode: bool = True, direct_mode: bool = True, start: str = "rvm",
                  **plan_options) -> Tracker:
     """A Tracker for `rig` and `grid`. body_height m of the tracked subject (default:
     the training subject's; `estimate_body_height` gives one from silhouettes);
@@ -291,7 +296,7 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
     (default): M4/M5 weigh each particle by a second likelihood mode at the mirror image
     of f^-1 too (`with_mirror_mode`; chosen on validation subjects, see the README);
     direct_mode (default): and by one at the direct detection (`with_direct_mode`; chosen
-    on validation subjects too)."""
+    on validation subjects too); start: where M4/M5's f^-1 is refined from (`with_start`)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if orientation not in ORIENTATIONS:
@@ -300,6 +305,8 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
         raise ValueError(f"inverse must be one of {INVERSES}, got {inverse!r}")
     if likelihood not in LIKELIHOODS:
         raise ValueError(f"likelihood must be one of {LIKELIHOODS}, got {likelihood!r}")
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {STARTS}, got {start!r}")
     if n_particles < 1 or subdivisions < 1 or window < 0 or max_gap < 0:
         raise ValueError("n_particles and subdivisions must be >= 1, window and max_gap >= 0")
     p = carve.plan(rig, grid, **plan_options)
@@ -314,6 +321,7 @@ def make_tracker(model: Model, rig: Rig, grid: carve.Grid, *, method: str = "M5"
         tracker = with_mirror_mode(tracker)
     if direct_mode:
         tracker = with_direct_mode(tracker)
+    tracker = with_start(tracker, start)
     return tracker if body_height is None else with_body_height(tracker, body_height)
 
 
@@ -393,6 +401,14 @@ def with_direct_mode(tracker: Tracker) -> Tracker:
     return dataclasses.replace(tracker, direct_mode=True)
 
 
+def with_start(tracker: Tracker, start: str) -> Tracker:
+    """The same tracker refining M4/M5's f^-1 from `start` (one of STARTS, see
+    `tracker_input`)."""
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {STARTS}, got {start!r}")
+    return dataclasses.replace(tracker, start=start)
+
+
 def mode_weight(tracker: Tracker, params: TrackerParams, v, x_in, b):
     """log weight () of a second likelihood mode at b (d,) beside f^-1(v) = x_in (d,):
     the observation model's evidence at the scale of the adaptive width,
@@ -419,19 +435,33 @@ def mirror_mode(tracker: Tracker, params: TrackerParams, v, x_in):
     return b, mode_weight(tracker, params, v, x_in, b)
 
 
-def direct_mode(tracker: Tracker, params: TrackerParams, v, x_in):
-    """The likelihood mode of M4/M5 at the direct detection of v (D,): (c (d,), log weight
-    () by `mode_weight` beside f^-1(v) = x_in (d,)). c is the latent point of the
+def direct_detection(model: Model, v):
+    """The direct detection of v (D,) in the latent space, c (d,): the latent point of the
     training pose nearest M1's joint angles of v (the direct RVM), refined on v
     (`gpdm.invert`): the observation model's optimum in that pose's basin. The hull's
     residual has several basins, and f^-1, started from the inverse RVM, may settle
-    in another (on a crawl, the legs' phase half a cycle on); where c explains the
-    hull nearly as well, the dynamics decide between the two."""
-    m = tracker.model
-    angles, _ = rvm.predict(m.direct_map, v)
-    near = jnp.argmin(jnp.sum((m.train_joint_angles - angles) ** 2, 1))
-    c = gpdm.invert(m.gpdm, v, m.train_latent[near])
-    return c, mode_weight(tracker, params, v, x_in, c)
+    in another (on a crawl, the legs' phase half a cycle on)."""
+    angles, _ = rvm.predict(model.direct_map, v)
+    near = jnp.argmin(jnp.sum((model.train_joint_angles - angles) ** 2, 1))
+    return gpdm.invert(model.gpdm, v, model.train_latent[near])
+
+
+def tracker_input(tracker: Tracker, v, x_refined):
+    """M4/M5's f^-1 of v (D,) and the other start's optimum, ((d,), (d,)), given f^-1
+    refined from the inverse RVM's prediction, x_refined (d,) (`refine`): start "rvm"
+    gives (x_refined, `direct_detection`), "direct" (`direct_detection`, x_refined).
+    The first is x_in, which the particles are drawn and weighed around; the second
+    is the direct mode's point (`direct_mode`)."""
+    c = direct_detection(tracker.model, v)
+    return (x_refined, c) if tracker.start == "rvm" else (c, x_refined)
+
+
+def direct_mode(tracker: Tracker, params: TrackerParams, v, x_in, x_other):
+    """The likelihood mode of M4/M5 at the other start's optimum x_other (d,)
+    (`tracker_input`; the direct detection with start "rvm"): (x_other, log weight ()
+    by `mode_weight` beside f^-1(v) = x_in (d,)). Where it explains the hull nearly as
+    well as x_in, the dynamics decide between the two."""
+    return x_other, mode_weight(tracker, params, v, x_in, x_other)
 
 
 def estimate_body_height(tracker: Tracker, silhouettes_frames) -> float:
@@ -577,6 +607,8 @@ def _seed(tracker, params, state, silhouettes):
     step_idx, _ = _choose_orientation(tracker, params, _training_scores(tracker, V), True, 0, 0.0)
     key, sub = jax.random.split(state.key)
     x_in = inverse(tracker.model, V[step_idx], tracker.inverse)
+    if tracker.method in ("M4", "M5") and tracker.start == "direct":
+        x_in, _ = tracker_input(tracker, V[step_idx], x_in)
     seeded = _seeded(state._replace(key=key), params, x_in,
                      _around(params, sub, x_in, tracker.n_particles))
     seeded = seeded._replace(last_inputs=jnp.broadcast_to(x_in, state.last_inputs.shape),
@@ -736,11 +768,13 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
     x_in = refine(model, v, x_rvm, tracker.inverse)
 
     if tracker.method in ("M4", "M5"):
+        if tracker.direct_mode or tracker.start == "direct":
+            x_in, x_other = tracker_input(tracker, v, x_in)
         nu = likelihood_width(tracker, params, v, x_in)
         particles, history, log_ratio = propose(model, params, state, k_seed, x_in, valid)
-        modes = tuple(mode(tracker, params, v, x_in) for mode, on in (
-            (mirror_mode, tracker.mirror_partners is not None),
-            (direct_mode, tracker.direct_mode)) if on)
+        modes = (() if tracker.mirror_partners is None else (mirror_mode(tracker, params, v, x_in),))
+        if tracker.direct_mode:
+            modes += (direct_mode(tracker, params, v, x_in, x_other),)
         loglik = log_likelihood(model, params, tracker.method, v, x_rvm, x_in, nu, particles,
                                 modes)
         log_w = log_ratio + jnp.where(valid, loglik, 0.0)

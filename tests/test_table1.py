@@ -112,14 +112,19 @@ def _given_model_and_plans(monkeypatch):
     monkeypatch.setattr(table1.tracker, "with_mirror_mode", lambda tr: tr)
 
 
-def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkeypatch):
-    """Stand-in tracks err by a set amount per (cameras, subject, w_input): with 8
-    cameras, validation subject 6 prefers w_input 0.1 (1.0 against 2.5) and subject 7
-    1e6 (3.0 against 1.0), so the means 2.0 and 1.75 choose 1e6; with 4 cameras 0.1
-    errs less on both. The test subjects' M5 tracks then run with the choice, and M4's
-    with the default."""
-    validation = {(8, 6): {0.1: 1.0, 1e6: 2.5}, (8, 7): {0.1: 3.0, 1e6: 1.0},
-                  (4, 6): {0.1: 1.0, 1e6: 2.0}, (4, 7): {0.1: 2.0, 1e6: 3.0}}
+def test_m5s_w_input_and_the_start_are_the_pair_of_lowest_mean_validation_error(
+        tmp_path, monkeypatch):
+    """Stand-in tracks err by a set amount per (cameras, subject, w_input, start): with 8
+    cameras the means over validation subjects 6 and 7 are 2.0 / 1.75 (w_input 0.1 /
+    1e6, start rvm) and 2.5 / 2.0 (start direct), which choose (1e6, rvm); with 4
+    cameras 1.5 / 2.5 and 1.0 / 2.0 choose (0.1, direct). The test subjects' M5 tracks
+    then run with the pair, and M4's with the default w_input and the chosen start."""
+    R, D = "rvm", "direct"
+    validation = {
+        (8, 6): {(0.1, R): 1.0, (1e6, R): 2.5, (0.1, D): 3.0, (1e6, D): 2.0},
+        (8, 7): {(0.1, R): 3.0, (1e6, R): 1.0, (0.1, D): 2.0, (1e6, D): 2.0},
+        (4, 6): {(0.1, R): 1.0, (1e6, R): 2.0, (0.1, D): 0.5, (1e6, D): 3.0},
+        (4, 7): {(0.1, R): 2.0, (1e6, R): 3.0, (0.1, D): 1.5, (1e6, D): 1.0}}
     used = []
 
     def track(out, tag, tr, params, key, seq):
@@ -127,9 +132,9 @@ def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkey
         s = int(tag.split("-s")[1].split("-")[0])
         c = int(tag.split("-c")[1].split("-")[0])
         if s >= 6:
-            err = validation[c, s][w]
+            err = validation[c, s][w, tr.start]
         else:
-            used.append((c, tr.method, w))
+            used.append((c, tr.method, w, tr.start))
             err = 1.0
         frames = np.full(4, err)
         return {"rms_deg": frames, "geodesic_deg": frames, "heading_error_deg": frames,
@@ -150,11 +155,16 @@ def test_m5s_w_input_is_the_one_of_lowest_mean_validation_error(tmp_path, monkey
     assert (result["config"]["orientation_templates"], result["config"]["mirror_mode"]) == (
         "training", "on")
     chosen = result["w_input"]["walking"]
-    assert chosen["8"]["chosen"] == 1e6 and chosen["4"]["chosen"] == pytest.approx(0.1)
-    assert chosen["8"]["validation_rms_deg"] == pytest.approx({"0.1": 2.0, "1e+06": 1.75})
-    assert chosen["4"]["validation_rms_deg"] == pytest.approx({"0.1": 1.5, "1e+06": 2.5})
-    assert sorted(set(used)) == [(4, "M4", 0.1), (4, "M5", 0.1), (8, "M4", 0.1), (8, "M5", 1e6)]
-    assert "| walking/8 | 1e+06 | 0.1: 2.00, 1e+06: 1.75 |" in table1.markdown(result)
+    assert (chosen["8"]["chosen"], chosen["8"]["start"]) == (1e6, R)
+    assert (chosen["4"]["chosen"], chosen["4"]["start"]) == (pytest.approx(0.1), D)
+    assert chosen["8"]["validation_rms_deg"] == pytest.approx(
+        {"0.1/rvm": 2.0, "1e+06/rvm": 1.75, "0.1/direct": 2.5, "1e+06/direct": 2.0})
+    assert chosen["4"]["validation_rms_deg"] == pytest.approx(
+        {"0.1/rvm": 1.5, "1e+06/rvm": 2.5, "0.1/direct": 1.0, "1e+06/direct": 2.0})
+    assert sorted(set(used)) == [(4, "M4", 0.1, D), (4, "M5", 0.1, D), (8, "M4", 0.1, R),
+                                 (8, "M5", 1e6, R)]
+    assert ("| walking/8 | 1e+06 / rvm | 0.1/rvm: 2.00, 1e+06/rvm: 1.75, 0.1/direct: 2.50, "
+            "1e+06/direct: 2.00 |") in table1.markdown(result)
     # Of the decidable frames, one in three with the legs swapped, none with the arms.
     assert result["legs_swapped_pct"]["walking"]["4"]["M5"] == pytest.approx(100 / 3)
     assert result["arms_swapped_pct"]["walking"]["8"]["M4"] == 0.0
@@ -184,9 +194,16 @@ def test_validation_subjects_may_not_be_test_subjects(capsys):
     with pytest.raises(SystemExit):
         table1.parse_args(["--subjects", "6"])
     assert "overlap the test subjects 1..6" in capsys.readouterr().err
-    # One w_input, given or set in --params, needs no validation subjects.
-    assert table1.parse_args(["--subjects", "6", "--w-input-choices", "0.1"]).w_input_choices == [0.1]
-    assert table1.parse_args(["--subjects", "6", "--params", "w_input=2"]).w_input_choices == [2.0]
+    # One w_input, given or set in --params, and one start need no validation subjects.
+    one = ["--subjects", "6", "--start-choices", "direct"]
+    assert table1.parse_args([*one, "--w-input-choices", "0.1"]).w_input_choices == [0.1]
+    assert table1.parse_args([*one, "--params", "w_input=2"]).start_choices == ["direct"]
+    with pytest.raises(SystemExit):
+        table1.parse_args(["--subjects", "6", "--w-input-choices", "0.1"])
+    assert "one --start-choices value" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        table1.parse_args(["--start-choices", "rvm,inverse"])
+    assert "--start-choices must be some of rvm,direct" in capsys.readouterr().err
 
 
 def test_the_margin_pairs_m5_with_the_runner_up_subject_by_subject():

@@ -670,18 +670,20 @@ def test_mirror_mode_likelihood_is_the_mixture_of_both_modes(trained):
     assert np.abs(m4 - (-sq(x_in) / 0.05 + np.log(c))).max() > 0.1   # the mode matters
 
 
-@pytest.mark.parametrize("option", ["mirror_mode", "direct_mode"])
-def test_a_likelihood_mode_tracks_without_nan_and_differs(trained, test_seq, option):
+@pytest.mark.parametrize("option, off, on", [("mirror_mode", False, True),
+                                             ("direct_mode", False, True),
+                                             ("start", "rvm", "direct")])
+def test_a_likelihood_option_tracks_without_nan_and_differs(trained, test_seq, option, off, on):
     _, m, _ = trained
     frames = [test_seq.frame_silhouettes(t) for t in range(test_seq.n_frames)]
     est = {}
-    for on in (False, True):
+    for value in (off, on):
         tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
                                   body_height=test_seq.subject.height, n_particles=64,
-                                  **{"mirror_mode": False, "direct_mode": False, option: on})
-        est[on] = _run(tr, tracker.default_params(), test_seq, frames)
-    assert np.all(np.isfinite(est[True].joint_angles)) and est[True].valid.all()
-    assert np.abs(est[True].joint_angles - est[False].joint_angles).max() > 1e-3
+                                  **{"mirror_mode": False, "direct_mode": False, option: value})
+        est[value] = _run(tr, tracker.default_params(), test_seq, frames)
+    assert np.all(np.isfinite(est[on].joint_angles)) and est[on].valid.all()
+    assert np.abs(est[on].joint_angles - est[off].joint_angles).max() > 1e-3
 
 
 def test_direct_mode_is_the_residuals_optimum_from_the_direct_detections_pose(trained):
@@ -692,7 +694,11 @@ def test_direct_mode_is_the_residuals_optimum_from_the_direct_detections_pose(tr
     seq, m, _ = trained
     tr = tracker.make_tracker(m, seq.rig, seq.grid, mirror_mode=True, direct_mode=True)
     particles, v, x_rvm, x_in, params = _likelihood_inputs(m, 40, 0.97, 5)
-    c, log_w = tracker.direct_mode(tr, params, v, x_in)
+    c = tracker.direct_detection(m, v)
+    np.testing.assert_array_equal(tracker.tracker_input(tr, v, x_in), (x_in, c))
+    np.testing.assert_array_equal(
+        tracker.tracker_input(tracker.with_start(tr, "direct"), v, x_in), (c, x_in))
+    _, log_w = tracker.direct_mode(tr, params, v, x_in, c)
     angles = np.asarray(rvm.predict(m.direct_map, v)[0])
     A, X = np.asarray(m.train_joint_angles), np.asarray(m.train_latent)
     start = X[np.argmin(np.sum((A - angles) ** 2, 1))]
@@ -713,3 +719,36 @@ def test_direct_mode_is_the_residuals_optimum_from_the_direct_detections_pose(tr
     terms = np.stack([-sq(x_in) / 0.05, -0.3 - sq(b) / 0.05, -0.7 - sq(c) / 0.05])
     np.testing.assert_allclose(got, scipy.special.logsumexp(terms, 0) + np.log(reliability),
                                rtol=1e-4, atol=1e-3)
+
+
+def test_start_direct_seeds_around_the_direct_detection(trained, test_seq):
+    """With start="direct" the first frame's particles are drawn around the refinement
+    (`gpdm.invert`) from the training pose nearest M1's angles, found by numpy, and with
+    "rvm" around the one from the inverse RVM's prediction; on a frame where the two
+    differ (M1-M3 read neither start)."""
+    _, m, _ = trained
+    A, X = np.asarray(m.train_joint_angles), np.asarray(m.train_latent)
+    tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
+                              body_height=test_seq.subject.height, n_particles=16)
+    params = tracker.default_params()
+    for t in range(test_seq.n_frames):
+        sil = jnp.asarray(test_seq.frame_silhouettes(t))
+        state = tracker.init(tr, params, jax.random.PRNGKey(t), sil)
+        V, _, _ = tracker._observe(tr, sil)
+        v = V[state.theta_step]
+        near = np.argmin(np.sum((A - np.asarray(rvm.predict(m.direct_map, v)[0])) ** 2, 1))
+        direct = np.asarray(gpdm.invert(m.gpdm, v, jnp.asarray(X[near])))
+        refined = np.asarray(tracker.inverse(m, v))
+        if np.linalg.norm(direct - refined) > 0.4:
+            break
+    else:
+        pytest.fail("no frame whose two starts' optima differ by 0.4")
+    # The seeds' prior is N(x_in, seed_spread^2 I). Where the two optima differ the
+    # residual is flat, and jit and eager runs of the refinement part by up to ~0.1.
+    gap = lambda state, x: np.linalg.norm(np.asarray(state.prior_means[0]) - x)
+    started = tracker.init(tracker.with_start(tr, "direct"), params, jax.random.PRNGKey(t), sil)
+    assert int(started.theta_step) == int(state.theta_step)
+    assert gap(state, refined) < gap(state, direct) / 2
+    assert gap(started, direct) < gap(started, refined) / 2
+    with pytest.raises(ValueError, match="start must be one of"):
+        tracker.make_tracker(m, test_seq.rig, test_seq.grid, start="inverse")
