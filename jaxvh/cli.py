@@ -157,6 +157,9 @@ def track(
                    "(README, Mirror mode)"),
     direct_mode: bool = typer.Option(
         True, help="M4/M5: a likelihood mode at the direct detection (README, Direct mode)"),
+    start: str = typer.Option("rvm", help="M4/M5: refine f^-1 from the inverse RVM's "
+                                          "prediction (rvm) or from the direct detection's "
+                                          "training pose (direct; README, Start of f^-1)"),
     out: Path = typer.Option(Path("track.npz"), help="output: per-frame results (.npz)"),
 ) -> None:
     """Track a sequence: per-frame joint angles and orientation (and errors vs ground truth)."""
@@ -191,7 +194,7 @@ def track(
                                   max_gap=tracker.MAX_GAP if max_gap is None else max_gap,
                                   sample_silhouettes=(seq.frame_silhouettes(t) for t in spread),
                                   templates_from=template_seq, mirror_mode=mirror_mode,
-                                  direct_mode=direct_mode)
+                                  direct_mode=direct_mode, start=start)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     if body_height <= 0:

@@ -9,7 +9,9 @@ from jaxvh.cli import app
                                                     ("--inverse", "lookup",
                                                      "inverse must be one of"),
                                                     ("--likelihood", "wide",
-                                                     "likelihood must be one of")])
+                                                     "likelihood must be one of"),
+                                                    ("--start", "inverse",
+                                                     "start must be one of")])
 def test_track_refuses_a_bad_option(tmp_path, trained, option, value, message):
     model.save(trained[1], tmp_path / "m.npz")
     path = tmp_path / "seq.npz"
