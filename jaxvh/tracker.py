@@ -58,7 +58,7 @@ weighted by how well it explains the hull (`mirror_mode`): a silhouette barely t
 left from right, and where the hull cannot, the dynamics decide. And
 (`with_direct_mode`, also `make_tracker`'s default) a mode at the direct detection:
 the observation model's optimum in the basin of the training pose nearest M1's joint
-angles (`direct_mode`), weighted the same way: where f^-1 lands in another basin of
+angles (`direct_detection`), weighted the same way (`mode_weight`): where f^-1 lands in another basin of
 the hull's residual than the direct regression points to, both stay in the
 likelihood. With `start="direct"` (`with_start`) the two swap roles: M4/M5's f^-1 is
 the refinement from the direct detection's training pose, and the direct mode sits at
@@ -397,7 +397,8 @@ def with_mirror_mode(tracker: Tracker) -> Tracker:
 
 
 def with_direct_mode(tracker: Tracker) -> Tracker:
-    """The same tracker with the direct mode (`direct_mode`) in M4/M5's likelihood."""
+    """The same tracker with the direct mode in M4/M5's likelihood: a mode at the other
+    start's optimum (`tracker_input`) weighted by `mode_weight`."""
     return dataclasses.replace(tracker, direct_mode=True)
 
 
@@ -448,20 +449,13 @@ def direct_detection(model: Model, v):
 
 def tracker_input(tracker: Tracker, v, x_refined):
     """M4/M5's f^-1 of v (D,) and the other start's optimum, ((d,), (d,)), given f^-1
-    refined from the inverse RVM's prediction, x_refined (d,) (`refine`): start "rvm"
-    gives (x_refined, `direct_detection`), "direct" (`direct_detection`, x_refined).
-    The first is x_in, which the particles are drawn and weighed around; the second
-    is the direct mode's point (`direct_mode`)."""
+    from the inverse RVM's prediction, x_refined (d,) (`refine`): start "rvm" gives
+    (x_refined, `direct_detection`), "direct" (`direct_detection`, x_refined). The
+    first is x_in, which the particles are drawn and weighed around; the second is the
+    direct mode's point, weighted by `mode_weight` (where it explains the hull nearly
+    as well as x_in, the dynamics decide between the two)."""
     c = direct_detection(tracker.model, v)
     return (x_refined, c) if tracker.start == "rvm" else (c, x_refined)
-
-
-def direct_mode(tracker: Tracker, params: TrackerParams, v, x_in, x_other):
-    """The likelihood mode of M4/M5 at the other start's optimum x_other (d,)
-    (`tracker_input`; the direct detection with start "rvm"): (x_other, log weight ()
-    by `mode_weight` beside f^-1(v) = x_in (d,)). Where it explains the hull nearly as
-    well as x_in, the dynamics decide between the two."""
-    return x_other, mode_weight(tracker, params, v, x_in, x_other)
 
 
 def estimate_body_height(tracker: Tracker, silhouettes_frames) -> float:
@@ -684,7 +678,7 @@ def log_likelihood(model: Model, params: TrackerParams, method: str, v, x_rvm, x
     M4: -|x_in - x_i|^2 / nu + log c(x_i). M5: x_in replaced by f^-1 of each particle's
     carved descriptor (9) (the RVM's, shifted by what the refinement moved x_in; no
     shift with inverse="rvm"), and - log P_i (8). modes: pairs (b (d,), log weight ())
-    of `mirror_mode` and `direct_mode`; with them the Gaussian term is the mixture of
+    of `mirror_mode` and the direct mode (`tracker_input`); with them the Gaussian term is the mixture of
     the one at x_in (x^theta_i) and, with each weight, the same at each b (x^theta_i +
     b - x_in)."""
     if method not in ("M4", "M5"):
@@ -774,7 +768,7 @@ def step(tracker: Tracker, params: TrackerParams, state: TrackerState, silhouett
         particles, history, log_ratio = propose(model, params, state, k_seed, x_in, valid)
         modes = (() if tracker.mirror_partners is None else (mirror_mode(tracker, params, v, x_in),))
         if tracker.direct_mode:
-            modes += (direct_mode(tracker, params, v, x_in, x_other),)
+            modes += ((x_other, mode_weight(tracker, params, v, x_in, x_other)),)
         loglik = log_likelihood(model, params, tracker.method, v, x_rvm, x_in, nu, particles,
                                 modes)
         log_w = log_ratio + jnp.where(valid, loglik, 0.0)

@@ -698,7 +698,7 @@ def test_direct_mode_is_the_residuals_optimum_from_the_direct_detections_pose(tr
     np.testing.assert_array_equal(tracker.tracker_input(tr, v, x_in), (x_in, c))
     np.testing.assert_array_equal(
         tracker.tracker_input(tracker.with_start(tr, "direct"), v, x_in), (c, x_in))
-    _, log_w = tracker.direct_mode(tr, params, v, x_in, c)
+    log_w = tracker.mode_weight(tr, params, v, x_in, c)
     angles = np.asarray(rvm.predict(m.direct_map, v)[0])
     A, X = np.asarray(m.train_joint_angles), np.asarray(m.train_latent)
     start = X[np.argmin(np.sum((A - angles) ** 2, 1))]
