@@ -124,7 +124,7 @@ def run_clip(args, motion: str, clip: str, figure_path: Path | None) -> dict:
     base = {c: table1.with_run_options(
                 tracker.Tracker(m, plans[c], jnp.float32(m.body_height),
                                 n_particles=args.particles, max_gap=args.max_gap),
-                train_views[c], args)
+                train_views[c], args, direct_mode=args.direct_mode == "on")
             for c in args.camera_list}
     params = tracker.default_params()
     emptied = [g + i for g in args.gaps for i in range(args.gap_length)]

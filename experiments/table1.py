@@ -5,8 +5,8 @@
         [--train-subject-from FIELD=SEED,...] [--filter-seed S] [--out table1]
         [--methods M1,...,M5] [--cameras 8,4] [--particles 256] [--inverse refined|rvm]
         [--params process_noise=0.2,...] [--w-input-choices 0.1,1e6]
-        [--start-choices rvm,direct] [--validation-subjects 6,7]
-        [--mirror-mode on|off] [--direct-mode on|off]
+        [--start-choices rvm,direct] [--direct-mode-choices on,off]
+        [--validation-subjects 6,7] [--mirror-mode on|off]
         [--diagnose-every 10] [--json]
 
 Per motion (clothing loose for dance and walking, tight for exercise, as the paper):
@@ -20,10 +20,12 @@ camera count (tracks cached in OUT/tracks/ under a tag of their settings and of 
 jaxvh source, so an interrupted run resumes and changed code tracks again). Errors are
 means over the subjects of each sequence's RMS (and geodesic) error. Before the test subjects, M5
 tracks the validation subjects (6 and 7) with each of `--w-input-choices` (0.1 carves
-as (9), 1e6 leaves the penalty (8) alone) and each of `--start-choices` (f^-1 refined
+as (9), 1e6 leaves the penalty (8) alone), each of `--start-choices` (f^-1 refined
 from the inverse RVM's prediction, or from the direct detection's training pose:
-`tracker.with_start`), and per camera count the pair of lowest mean error tracks the
-test subjects (the start M4's too).
+`tracker.with_start`) and each of `--direct-mode-choices` (a likelihood mode at the
+direct detection, or none: `tracker.with_direct_mode`), and per camera count the
+triple of lowest mean error tracks the test subjects (the start and the direct mode
+M4's too).
 
 Diagnostics, every `--diagnose-every`-th frame of each test sequence, to explain the
 ordering: the phantom volume ratio (visual hull voxels / refined voxels), and the
@@ -80,6 +82,9 @@ W_INPUT_CHOICES = (float(tracker.default_params().w_input), 1e6)
 # the direct detection's training pose (validation subjects 6-7 of the 15 clips:
 # neither start errs less everywhere, see the README's Table 1 notes).
 START_CHOICES = tracker.STARTS
+# M4/M5's direct mode, chosen per cell with them: on (the default since 2026-12-24 10:00
+# until validation chose it per cell) or off (seed 2's walk/4 errs less without it).
+DIRECT_MODE_CHOICES = ("on", "off")
 TIGHT = ("exercise",)
 TEMPLATES = ("training", "training+hull")
 # Per-cell tables: the mean over the test subjects of their per-subject values.
@@ -138,9 +143,10 @@ def add_model_folder_options(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
 
 
-def add_tracker_options(ap: argparse.ArgumentParser) -> None:
-    """--orientation-templates, --mirror-mode and --direct-mode, what `with_run_options`
-    adds to a tracker, for table1 and the scripts that track as it does."""
+def add_tracker_options(ap: argparse.ArgumentParser, direct_mode: bool = True) -> None:
+    """--orientation-templates, --mirror-mode and (if direct_mode; table1 chooses it per
+    cell instead) --direct-mode, what `with_run_options` adds to a tracker, for table1
+    and the scripts that track as it does."""
     ap.add_argument("--orientation-templates", default="training+hull", choices=TEMPLATES,
                     help="what every method's orientation is matched against: the training "
                          "descriptors and the training subject's hulls seen by each rig "
@@ -150,20 +156,23 @@ def add_tracker_options(ap: argparse.ArgumentParser) -> None:
                     help="M4/M5 weigh each particle by a second likelihood mode at the mirror "
                          "image of f^-1 too (on, the default: tracker.with_mirror_mode), or "
                          "not (off, every run before 2026-12-23 16:00)")
-    ap.add_argument("--direct-mode", default="on", choices=("on", "off"),
-                    help="M4/M5 weigh each particle by a likelihood mode at the direct "
-                         "detection too (on, the default: tracker.with_direct_mode), or not "
-                         "(off, every run before 2026-12-24 10:00)")
+    if direct_mode:
+        ap.add_argument("--direct-mode", default="on", choices=DIRECT_MODE_CHOICES,
+                        help="M4/M5 weigh each particle by a likelihood mode at the direct "
+                             "detection too (on, the default: tracker.with_direct_mode), or "
+                             "not (off, every run before 2026-12-24 10:00)")
 
 
-def with_run_options(tr: tracker.Tracker, train_view, args) -> tracker.Tracker:
+def with_run_options(tr: tracker.Tracker, train_view, args,
+                     direct_mode: bool) -> tracker.Tracker:
     """tr with what `add_tracker_options` asks for: the orientation templates of the
-    training subject's view by tr's rig (a Sequence), the mirror and the direct modes."""
+    training subject's view by tr's rig (a Sequence), the mirror mode, and the direct
+    mode if direct_mode."""
     if args.orientation_templates == "training+hull":
         tr = tracker.with_hull_templates(tr, train_view)
     if args.mirror_mode == "on":
         tr = tracker.with_mirror_mode(tr)
-    return tracker.with_direct_mode(tr) if args.direct_mode == "on" else tr
+    return tracker.with_direct_mode(tr) if direct_mode else tr
 
 
 def subjects_and_cameras(ap: argparse.ArgumentParser, args) -> None:
@@ -223,13 +232,18 @@ def parse_args(argv):
                     help="M4/M5's start of f^-1 per cell (tracker.with_start), chosen with "
                          "M5's w_input on the validation subjects (default rvm,direct; "
                          "rvm alone before 2026-12-24 14:00)")
+    ap.add_argument("--direct-mode-choices", default=",".join(DIRECT_MODE_CHOICES),
+                    help="M4/M5's direct mode per cell (tracker.with_direct_mode), chosen "
+                         "with M5's w_input and the start on the validation subjects "
+                         "(default on,off; on alone from 2026-12-24 10:00 to 19:00, off "
+                         "alone before)")
     ap.add_argument("--validation-subjects", default="6,7",
-                    help="the subjects that choose M5's w_input and the start (never test "
-                         "subjects)")
+                    help="the subjects that choose M5's w_input, the start and the direct "
+                         "mode (never test subjects)")
     ap.add_argument("--dynamics-order", default="auto", type=model.dynamics_order,
                     help="the GPDM's dynamics on the last 1 (the paper's) or 2 latent points, "
                          "or auto (default): the better fit of the two")
-    add_tracker_options(ap)
+    add_tracker_options(ap, direct_mode=False)
     ap.add_argument("--diagnose-every", type=int, default=10,
                     help="diagnostics on every k-th frame (0: none)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON last")
@@ -269,15 +283,20 @@ def parse_args(argv):
     if not a.start_choices or set(a.start_choices) - set(tracker.STARTS):
         ap.error(f"--start-choices must be some of {','.join(tracker.STARTS)}, got "
                  f"{a.start_choices}")
+    a.direct_mode_choices = [dm for dm in a.direct_mode_choices.split(",") if dm]
+    if not a.direct_mode_choices or set(a.direct_mode_choices) - set(DIRECT_MODE_CHOICES):
+        ap.error(f"--direct-mode-choices must be some of {','.join(DIRECT_MODE_CHOICES)}, "
+                 f"got {a.direct_mode_choices}")
     test = range(a.first_subject, a.first_subject + a.subjects)
-    if len(a.w_input_choices) * len(a.start_choices) > 1 and "M5" in a.methods:
+    n_choices = len(a.w_input_choices) * len(a.start_choices) * len(a.direct_mode_choices)
+    if n_choices > 1 and "M5" in a.methods:
         if not a.validation_subjects or min(a.validation_subjects) < 1:
             ap.error("--validation-subjects must be subject numbers >= 1")
         if set(test) & set(a.validation_subjects):
             ap.error(f"the validation subjects {a.validation_subjects} overlap the test "
                      f"subjects {test.start}..{test.stop - 1}: pass other "
-                     "--validation-subjects, or one --w-input-choices value and one "
-                     "--start-choices value")
+                     "--validation-subjects, or one value each of --w-input-choices, "
+                     "--start-choices and --direct-mode-choices")
     return a
 
 
@@ -504,11 +523,12 @@ def source_digest(root: Path = Path(jaxvh.__file__).parent) -> str:
     return h.hexdigest()[:8]
 
 
-def track_tag(args, meth: str, model_digest: str, plan, p, start: str = "rvm") -> str:
+def track_tag(args, meth: str, model_digest: str, plan, p, start: str = "rvm",
+              direct_mode: str = "off") -> str:
     """The cache tag of a track: what it depends on, the jaxvh source, the model file
     and the carving lists' sizes, f^-1, the orientation's rival parameters and
-    templates, and for M4/M5 the particles, the hyperparameters' values p and f^-1's
-    start (the detection methods use none of them)."""
+    templates, and for M4/M5 the particles, the hyperparameters' values p, the mirror
+    mode, the direct mode and f^-1's start (the detection methods use none of them)."""
     values = {k: float(v) for k, v in p._asdict().items()}
     rival = [values["rival_decay"], values["rival_margin"]]
     return hashlib.sha1(json.dumps(
@@ -518,14 +538,14 @@ def track_tag(args, meth: str, model_digest: str, plan, p, start: str = "rvm") -
         + ([values, args.particles, args.filter_seed, args.likelihood]
            if meth in ("M4", "M5") else [])
         + (["mirror mode"] if args.mirror_mode == "on" and meth in ("M4", "M5") else [])
-        + (["direct mode"] if args.direct_mode == "on" and meth in ("M4", "M5") else [])
+        + (["direct mode"] if direct_mode == "on" and meth in ("M4", "M5") else [])
         + ([f"start {start}"] if start != "rvm" and meth in ("M4", "M5") else []),
         sort_keys=True).encode()).hexdigest()[:8]
 
 
 def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None:
-    """One motion of the table: train (or load) its model, choose M5's w_input on the
-    validation subjects, track the test subjects; fills result's tables for motion
+    """One motion of the table: train (or load) its model, choose M5's w_input, the
+    start and the direct mode on the validation subjects, track the test subjects; fills result's tables for motion
     and traces[motion, cameras, subject, method] with the per-frame tracks."""
     out, params = args.out, args.tracker_params
     clothing = "tight" if motion in TIGHT else "loose"
@@ -543,48 +563,54 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                                                 n_particles=args.particles,
                                                 inverse=args.inverse,
                                                 likelihood=args.likelihood),
-                                train_views[c], args)
+                                train_views[c], args, direct_mode=False)
             for c in args.cameras}
 
-    def tag(c, s, meth, p, start):
+    def tag(c, s, meth, p, start, direct_mode):
         return (f"{motion}-{clip}-{clothing}-c{c}-s{s}-{meth}-"
-                f"{track_tag(args, meth, model_digest, plans[c], p, start)}")
+                f"{track_tag(args, meth, model_digest, plans[c], p, start, direct_mode)}")
 
     def subject_tracks(s, jobs, need_views=False):
         """Subject s's tracks {name: result} of jobs {name: (cameras, method,
-        params, f^-1's start)}, rendering the subject only when a track is not cached
-        (or need_views); (tracks, views or None)."""
+        params, f^-1's start, direct mode "on" | "off")}, rendering the subject only
+        when a track is not cached (or need_views); (tracks, views or None)."""
         views = None
         if need_views or not all((out / "tracks" / f"{tag(c, s, *job)}.npz").is_file()
                                  for c, *job in jobs.values()):
             views = studio_views(clip, clothing, args.frames, s, args.seed, args.cameras)
         key = jax.random.fold_in(jax.random.PRNGKey(args.filter_seed), s)
         tracks = {}
-        for name, (c, meth, p, start) in jobs.items():
+        for name, (c, meth, p, start, direct_mode) in jobs.items():
             height = views[c].subject.height if views else 1.0   # unused when cached
             tr = dataclasses.replace(base[c], method=meth, body_height=jnp.float32(height),
-                                     start=start)
-            tracks[name] = track_cached(out, tag(c, s, meth, p, start), tr, p, key,
-                                        views[c] if views else None)
+                                     start=start, direct_mode=direct_mode == "on")
+            tracks[name] = track_cached(out, tag(c, s, meth, p, start, direct_mode), tr, p,
+                                        key, views[c] if views else None)
         return tracks, views
 
-    # Per camera count, M5's w_input and M4/M5's start of f^-1: the pair of lowest mean
-    # RMS error of M5 over the validation subjects (the first on a tie).
+    # Per camera count, M5's w_input and M4/M5's start of f^-1 and direct mode: the
+    # triple of lowest mean RMS error of M5 over the validation subjects (the first on
+    # a tie).
     with_w = lambda w: params._replace(w_input=jnp.float32(w))
-    choices = [(w, start) for start in args.start_choices for w in args.w_input_choices]
-    label = lambda w, start: f"{w:g}" + (f"/{start}" if len(args.start_choices) > 1 else "")
+    choices = [(w, start, dm) for dm in args.direct_mode_choices
+               for start in args.start_choices for w in args.w_input_choices]
+
+    def label(w, start, dm):
+        return "/".join([f"{w:g}"] + [start] * (len(args.start_choices) > 1)
+                        + [f"direct {dm}"] * (len(args.direct_mode_choices) > 1))
+
     chosen = {c: choices[0] for c in args.cameras}
     errors = {c: {} for c in args.cameras}
     if "M5" in args.methods and len(choices) > 1:
         errors = {c: {ch: [] for ch in choices} for c in args.cameras}
         for s in tqdm(args.validation_subjects, desc=f"{motion} validation subjects"):
-            tracks, _ = subject_tracks(s, {(c, ch): (c, "M5", with_w(ch[0]), ch[1])
+            tracks, _ = subject_tracks(s, {(c, ch): (c, "M5", with_w(ch[0]), *ch[1:])
                                            for c in args.cameras for ch in choices})
             for (c, ch), res in tracks.items():
                 errors[c][ch].append(sequence_rms(res))
         chosen = {c: min(choices, key=lambda ch: np.mean(errors[c][ch])) for c in args.cameras}
     result["w_input"][motion] = {
-        str(c): {"chosen": chosen[c][0], "start": chosen[c][1],
+        str(c): {"chosen": chosen[c][0], "start": chosen[c][1], "direct_mode": chosen[c][2],
                  "validation_rms_deg": {label(*ch): float(np.mean(e))
                                         for ch, e in errors[c].items()}}
         for c in args.cameras}
@@ -599,7 +625,7 @@ def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None
                                       f"{args.inverse}.json")
         tracks, views = subject_tracks(
             s, {(c, meth): (c, meth, with_w(chosen[c][0]) if meth == "M5" else params,
-                            chosen[c][1] if meth in ("M4", "M5") else "rvm")
+                            *(chosen[c][1:] if meth in ("M4", "M5") else ("rvm", "off")))
                 for c in args.cameras for meth in args.methods},
             need_views=bool(args.diagnose_every) and not diag_path.is_file())
         for (c, meth), res in tracks.items():
@@ -646,7 +672,8 @@ def run(args) -> dict:
                          "particles": args.particles, "inverse": args.inverse,
                          "likelihood": args.likelihood,
                          "orientation_templates": args.orientation_templates,
-                         "mirror_mode": args.mirror_mode, "direct_mode": args.direct_mode,
+                         "mirror_mode": args.mirror_mode,
+                         "direct_mode_choices": args.direct_mode_choices,
                          "dynamics_order": args.dynamics_order,
                          "params": {k: round(float(v), 6) for k, v in params._asdict().items()},
                          "param_overrides": args.params,
@@ -709,6 +736,14 @@ def margins(per_subject: dict) -> dict:
     return out
 
 
+def direct_mode_words(cfg: dict) -> str:
+    """The direct mode in a table's settings line, from its config (runs before the
+    per-cell choice name one "direct_mode")."""
+    choices = cfg.get("direct_mode_choices", [cfg.get("direct_mode", "off")])
+    return {("on",): ", direct mode", ("off",): ""}.get(tuple(choices),
+                                                       ", direct mode chosen per cell")
+
+
 def markdown(result: dict) -> str:
     """Table 1 shaped like the paper's: ours (paper's) per cell, then the geodesic,
     heading and diagnostic tables."""
@@ -724,7 +759,7 @@ def markdown(result: dict) -> str:
              f"{cfg['particles']} particles, f^-1 {cfg.get('inverse', 'rvm')}, likelihood "
              f"width {cfg.get('likelihood', 'fixed')}"
              f"{', mirror mode' if cfg.get('mirror_mode') in (True, 'on') else ''}"
-             f"{', direct mode' if cfg.get('direct_mode') == 'on' else ''}, GPDM "
+             f"{direct_mode_words(cfg)}, GPDM "
              f"dynamics order "
              f"{cfg.get('dynamics_order', 1)}; clips "
              + ", ".join(f"{k}={v} ({cfg['clothing'][k]})" for k, v in cfg["clips"].items())
@@ -771,11 +806,12 @@ def markdown(result: dict) -> str:
     chosen = {f"{mo}/{c}": w for mo, byc in result.get("w_input", {}).items()
               for c, w in byc.items() if w["validation_rms_deg"]}
     if chosen:
-        lines += ["", "## M5's w_input (and M4/M5's start) per cell, chosen on validation "
-                  "subjects " + ", ".join(map(str, cfg["validation_subjects"])), "",
-                  "| cell | chosen | validation RMS error per choice (deg) |", "|---|---|---|"]
+        lines += ["", "## M5's w_input (and M4/M5's start and direct mode) per cell, chosen "
+                  "on validation subjects " + ", ".join(map(str, cfg["validation_subjects"])),
+                  "", "| cell | chosen | validation RMS error per choice (deg) |",
+                  "|---|---|---|"]
         lines += [f"| {cell} | {w['chosen']:g}" + (f" / {w['start']}" if "start" in w else "")
-                  + " | "
+                  + (f" / direct {w['direct_mode']}" if "direct_mode" in w else "") + " | "
                   + ", ".join(f"{k}: {v:.2f}" for k, v in w["validation_rms_deg"].items()) + " |"
                   for cell, w in chosen.items()]
     overflow = {f"{mo}/{c}": sum(r["overflow"] for r in byc[cfg["methods"][0]])

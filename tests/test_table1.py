@@ -112,19 +112,26 @@ def _given_model_and_plans(monkeypatch):
     monkeypatch.setattr(table1.tracker, "with_mirror_mode", lambda tr: tr)
 
 
-def test_m5s_w_input_and_the_start_are_the_pair_of_lowest_mean_validation_error(
+def test_m5s_w_input_the_start_and_the_direct_mode_are_the_triple_of_lowest_validation_error(
         tmp_path, monkeypatch):
-    """Stand-in tracks err by a set amount per (cameras, subject, w_input, start): with 8
-    cameras the means over validation subjects 6 and 7 are 2.0 / 1.75 (w_input 0.1 /
-    1e6, start rvm) and 2.5 / 2.0 (start direct), which choose (1e6, rvm); with 4
-    cameras 1.5 / 2.5 and 1.0 / 2.0 choose (0.1, direct). The test subjects' M5 tracks
-    then run with the pair, and M4's with the default w_input and the chosen start."""
+    """Stand-in tracks err by a set amount per (cameras, subject, w_input, start, direct
+    mode). With the direct mode on, the means over validation subjects 6 and 7 are, with
+    8 cameras, 2.0 / 1.75 (w_input 0.1 / 1e6, start rvm) and 2.5 / 2.0 (start direct),
+    and with 4 cameras 1.5 / 2.5 and 1.0 / 2.0. With it off they are 2.5 / 1.5 / 3.0 /
+    3.0 and 3.0 / 3.0 / 3.0 / 3.0. So 8 cameras choose (1e6, rvm, off) and 4 cameras
+    (0.1, direct, on). The test subjects' M5 tracks then run with the triple, and M4's
+    with the default w_input and the chosen start and direct mode."""
     R, D = "rvm", "direct"
-    validation = {
+    on = {
         (8, 6): {(0.1, R): 1.0, (1e6, R): 2.5, (0.1, D): 3.0, (1e6, D): 2.0},
         (8, 7): {(0.1, R): 3.0, (1e6, R): 1.0, (0.1, D): 2.0, (1e6, D): 2.0},
         (4, 6): {(0.1, R): 1.0, (1e6, R): 2.0, (0.1, D): 0.5, (1e6, D): 3.0},
         (4, 7): {(0.1, R): 2.0, (1e6, R): 3.0, (0.1, D): 1.5, (1e6, D): 1.0}}
+    off = {
+        (8, 6): {(0.1, R): 2.0, (1e6, R): 2.0, (0.1, D): 3.0, (1e6, D): 3.0},
+        (8, 7): {(0.1, R): 3.0, (1e6, R): 1.0, (0.1, D): 3.0, (1e6, D): 3.0},
+        (4, 6): {(0.1, R): 3.0, (1e6, R): 3.0, (0.1, D): 3.0, (1e6, D): 3.0},
+        (4, 7): {(0.1, R): 3.0, (1e6, R): 3.0, (0.1, D): 3.0, (1e6, D): 3.0}}
     used = []
 
     def track(out, tag, tr, params, key, seq):
@@ -132,9 +139,9 @@ def test_m5s_w_input_and_the_start_are_the_pair_of_lowest_mean_validation_error(
         s = int(tag.split("-s")[1].split("-")[0])
         c = int(tag.split("-c")[1].split("-")[0])
         if s >= 6:
-            err = validation[c, s][w, tr.start]
+            err = (on if tr.direct_mode else off)[c, s][w, tr.start]
         else:
-            used.append((c, tr.method, w, tr.start))
+            used.append((c, tr.method, w, tr.start, tr.direct_mode))
             err = 1.0
         frames = np.full(4, err)
         return {"rms_deg": frames, "geodesic_deg": frames, "heading_error_deg": frames,
@@ -150,21 +157,28 @@ def test_m5s_w_input_and_the_start_are_the_pair_of_lowest_mean_validation_error(
     monkeypatch.setattr(table1, "figure6", lambda *a: None)
     monkeypatch.setattr(table1, "figure7", lambda *a: None)
     result = table1.run(table1.parse_args(
-        ["--clips", "walking=walk", "--methods", "M4,M5", "--subjects", "2", "--frames", "4",
+        ["--clips", "walking=walk", "--methods", "M3,M4,M5", "--subjects", "2", "--frames", "4",
          "--diagnose-every", "0", "--orientation-templates", "training", "--out", str(tmp_path)]))
-    assert (result["config"]["orientation_templates"], result["config"]["mirror_mode"]) == (
-        "training", "on")
+    assert (result["config"]["orientation_templates"], result["config"]["mirror_mode"],
+            result["config"]["direct_mode_choices"]) == ("training", "on", ["on", "off"])
     chosen = result["w_input"]["walking"]
-    assert (chosen["8"]["chosen"], chosen["8"]["start"]) == (1e6, R)
-    assert (chosen["4"]["chosen"], chosen["4"]["start"]) == (pytest.approx(0.1), D)
+    assert (chosen["8"]["chosen"], chosen["8"]["start"], chosen["8"]["direct_mode"]) == (
+        1e6, R, "off")
+    assert (chosen["4"]["chosen"], chosen["4"]["start"], chosen["4"]["direct_mode"]) == (
+        pytest.approx(0.1), D, "on")
     assert chosen["8"]["validation_rms_deg"] == pytest.approx(
-        {"0.1/rvm": 2.0, "1e+06/rvm": 1.75, "0.1/direct": 2.5, "1e+06/direct": 2.0})
-    assert chosen["4"]["validation_rms_deg"] == pytest.approx(
-        {"0.1/rvm": 1.5, "1e+06/rvm": 2.5, "0.1/direct": 1.0, "1e+06/direct": 2.0})
-    assert sorted(set(used)) == [(4, "M4", 0.1, D), (4, "M5", 0.1, D), (8, "M4", 0.1, R),
-                                 (8, "M5", 1e6, R)]
-    assert ("| walking/8 | 1e+06 / rvm | 0.1/rvm: 2.00, 1e+06/rvm: 1.75, 0.1/direct: 2.50, "
-            "1e+06/direct: 2.00 |") in table1.markdown(result)
+        {"0.1/rvm/direct on": 2.0, "1e+06/rvm/direct on": 1.75, "0.1/direct/direct on": 2.5,
+         "1e+06/direct/direct on": 2.0, "0.1/rvm/direct off": 2.5,
+         "1e+06/rvm/direct off": 1.5, "0.1/direct/direct off": 3.0,
+         "1e+06/direct/direct off": 3.0})
+    assert chosen["4"]["validation_rms_deg"]["0.1/direct/direct on"] == pytest.approx(1.0)
+    # M3 reads neither the start nor the direct mode: its tracks run with the defaults.
+    assert sorted(set(used)) == [(4, "M3", 0.1, R, False), (4, "M4", 0.1, D, True),
+                                 (4, "M5", 0.1, D, True), (8, "M3", 0.1, R, False),
+                                 (8, "M4", 0.1, R, False), (8, "M5", 1e6, R, False)]
+    assert "| walking/8 | 1e+06 / rvm / direct off | 0.1/rvm/direct on: 2.00, " in (
+        table1.markdown(result))
+    assert "direct mode chosen per cell" in table1.markdown(result)
     # Of the decidable frames, one in three with the legs swapped, none with the arms.
     assert result["legs_swapped_pct"]["walking"]["4"]["M5"] == pytest.approx(100 / 3)
     assert result["arms_swapped_pct"]["walking"]["8"]["M4"] == 0.0
@@ -194,16 +208,24 @@ def test_validation_subjects_may_not_be_test_subjects(capsys):
     with pytest.raises(SystemExit):
         table1.parse_args(["--subjects", "6"])
     assert "overlap the test subjects 1..6" in capsys.readouterr().err
-    # One w_input, given or set in --params, and one start need no validation subjects.
-    one = ["--subjects", "6", "--start-choices", "direct"]
+    # One w_input, given or set in --params, one start and one direct mode need no
+    # validation subjects.
+    one = ["--subjects", "6", "--start-choices", "direct", "--direct-mode-choices", "on"]
     assert table1.parse_args([*one, "--w-input-choices", "0.1"]).w_input_choices == [0.1]
     assert table1.parse_args([*one, "--params", "w_input=2"]).start_choices == ["direct"]
     with pytest.raises(SystemExit):
         table1.parse_args(["--subjects", "6", "--w-input-choices", "0.1"])
-    assert "one --start-choices value" in capsys.readouterr().err
+    assert "one value each of --w-input-choices" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        table1.parse_args(["--subjects", "6", "--w-input-choices", "0.1", "--start-choices",
+                           "rvm"])
+    assert "one value each of --w-input-choices" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         table1.parse_args(["--start-choices", "rvm,inverse"])
     assert "--start-choices must be some of rvm,direct" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        table1.parse_args(["--direct-mode-choices", "on,maybe"])
+    assert "--direct-mode-choices must be some of on,off" in capsys.readouterr().err
 
 
 def test_the_margin_pairs_m5_with_the_runner_up_subject_by_subject():
