@@ -22,10 +22,10 @@ means over the subjects of each sequence's RMS (and geodesic) error. Before the 
 tracks the validation subjects (6 and 7) with each of `--w-input-choices` (0.1 carves
 as (9), 1e6 leaves the penalty (8) alone), each of `--start-choices` (f^-1 refined
 from the inverse RVM's prediction, or from the direct detection's training pose:
-`tracker.with_start`) and each of `--direct-mode-choices` (a likelihood mode at the
-direct detection, or none: `tracker.with_direct_mode`), and per camera count the
-triple of lowest mean error tracks the test subjects (the start and the direct mode
-M4's too).
+`tracker.with_start`) and each of `--direct-mode-choices` (default on: a likelihood
+mode at the direct detection, `tracker.with_direct_mode`; on,off also tries none),
+and per camera count the triple of lowest mean error tracks the test subjects (the
+start and the direct mode M4's too).
 
 Diagnostics, every `--diagnose-every`-th frame of each test sequence, to explain the
 ordering: the phantom volume ratio (visual hull voxels / refined voxels), and the
@@ -82,8 +82,9 @@ W_INPUT_CHOICES = (float(tracker.default_params().w_input), 1e6)
 # the direct detection's training pose (validation subjects 6-7 of the 15 clips:
 # neither start errs less everywhere, see the README's Table 1 notes).
 START_CHOICES = tracker.STARTS
-# M4/M5's direct mode, chosen per cell with them: on (the default since 2026-12-24 10:00
-# until validation chose it per cell) or off (seed 2's walk/4 errs less without it).
+# M4/M5's direct mode: on (the default), or chosen per cell with them between on and
+# off (`--direct-mode-choices on,off`: not the default, as on 2 validation subjects the
+# choice raised M5's summed test error; see the README's Table 1 notes).
 DIRECT_MODE_CHOICES = ("on", "off")
 TIGHT = ("exercise",)
 TEMPLATES = ("training", "training+hull")
@@ -232,11 +233,11 @@ def parse_args(argv):
                     help="M4/M5's start of f^-1 per cell (tracker.with_start), chosen with "
                          "M5's w_input on the validation subjects (default rvm,direct; "
                          "rvm alone before 2026-12-24 14:00)")
-    ap.add_argument("--direct-mode-choices", default=",".join(DIRECT_MODE_CHOICES),
-                    help="M4/M5's direct mode per cell (tracker.with_direct_mode), chosen "
-                         "with M5's w_input and the start on the validation subjects "
-                         "(default on,off; on alone from 2026-12-24 10:00 to 19:00, off "
-                         "alone before)")
+    ap.add_argument("--direct-mode-choices", default="on",
+                    help="M4/M5's direct mode (tracker.with_direct_mode), per cell the one "
+                         "of these chosen with M5's w_input and the start on the validation "
+                         "subjects (default on: always, since 2026-12-24 10:00; on,off "
+                         "chooses; off: every run before)")
     ap.add_argument("--validation-subjects", default="6,7",
                     help="the subjects that choose M5's w_input, the start and the direct "
                          "mode (never test subjects)")

@@ -158,7 +158,8 @@ def test_m5s_w_input_the_start_and_the_direct_mode_are_the_triple_of_lowest_vali
     monkeypatch.setattr(table1, "figure7", lambda *a: None)
     result = table1.run(table1.parse_args(
         ["--clips", "walking=walk", "--methods", "M3,M4,M5", "--subjects", "2", "--frames", "4",
-         "--diagnose-every", "0", "--orientation-templates", "training", "--out", str(tmp_path)]))
+         "--diagnose-every", "0", "--orientation-templates", "training",
+         "--direct-mode-choices", "on,off", "--out", str(tmp_path)]))
     assert (result["config"]["orientation_templates"], result["config"]["mirror_mode"],
             result["config"]["direct_mode_choices"]) == ("training", "on", ["on", "off"])
     chosen = result["w_input"]["walking"]
@@ -208,17 +209,18 @@ def test_validation_subjects_may_not_be_test_subjects(capsys):
     with pytest.raises(SystemExit):
         table1.parse_args(["--subjects", "6"])
     assert "overlap the test subjects 1..6" in capsys.readouterr().err
-    # One w_input, given or set in --params, one start and one direct mode need no
-    # validation subjects.
-    one = ["--subjects", "6", "--start-choices", "direct", "--direct-mode-choices", "on"]
+    # One w_input, given or set in --params, one start and one direct mode (the default
+    # "on") need no validation subjects.
+    one = ["--subjects", "6", "--start-choices", "direct"]
     assert table1.parse_args([*one, "--w-input-choices", "0.1"]).w_input_choices == [0.1]
+    assert table1.parse_args([*one, "--w-input-choices", "0.1"]).direct_mode_choices == ["on"]
     assert table1.parse_args([*one, "--params", "w_input=2"]).start_choices == ["direct"]
     with pytest.raises(SystemExit):
         table1.parse_args(["--subjects", "6", "--w-input-choices", "0.1"])
     assert "one value each of --w-input-choices" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         table1.parse_args(["--subjects", "6", "--w-input-choices", "0.1", "--start-choices",
-                           "rvm"])
+                           "rvm", "--direct-mode-choices", "on,off"])
     assert "one value each of --w-input-choices" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         table1.parse_args(["--start-choices", "rvm,inverse"])
