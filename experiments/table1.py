@@ -145,9 +145,9 @@ def add_model_folder_options(ap: argparse.ArgumentParser) -> None:
 
 
 def add_tracker_options(ap: argparse.ArgumentParser, direct_mode: bool = True) -> None:
-    """--orientation-templates, --mirror-mode and (if direct_mode; table1 chooses it per
-    cell instead) --direct-mode, what `with_run_options` adds to a tracker, for table1
-    and the scripts that track as it does."""
+    """--orientation-templates, --mirror-mode and (if direct_mode; table1 has
+    --direct-mode-choices instead) --direct-mode, what `with_run_options` adds to a
+    tracker, for table1 and the scripts that track as it does."""
     ap.add_argument("--orientation-templates", default="training+hull", choices=TEMPLATES,
                     help="what every method's orientation is matched against: the training "
                          "descriptors and the training subject's hulls seen by each rig "
@@ -546,8 +546,9 @@ def track_tag(args, meth: str, model_digest: str, plan, p, start: str = "rvm",
 
 def run_motion(args, result: dict, traces: dict, motion: str, clip: str) -> None:
     """One motion of the table: train (or load) its model, choose M5's w_input, the
-    start and the direct mode on the validation subjects, track the test subjects; fills result's tables for motion
-    and traces[motion, cameras, subject, method] with the per-frame tracks."""
+    start and the direct mode on the validation subjects, track the test subjects;
+    fills result's tables for motion and traces[motion, cameras, subject, method] with
+    the per-frame tracks."""
     out, params = args.out, args.tracker_params
     clothing = "tight" if motion in TIGHT else "loose"
     m, summary, model_digest = trained_model(out, motion, clip, clothing,
