@@ -524,8 +524,8 @@ def source_digest(root: Path = Path(jaxvh.__file__).parent) -> str:
     return h.hexdigest()[:8]
 
 
-def track_tag(args, meth: str, model_digest: str, plan, p, start: str = "rvm",
-              direct_mode: str = "off") -> str:
+def track_tag(args, meth: str, model_digest: str, plan, p, start: str,
+              direct_mode: str) -> str:
     """The cache tag of a track: what it depends on, the jaxvh source, the model file
     and the carving lists' sizes, f^-1, the orientation's rival parameters and
     templates, and for M4/M5 the particles, the hyperparameters' values p, the mirror
