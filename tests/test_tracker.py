@@ -731,14 +731,18 @@ def test_start_direct_seeds_around_the_direct_detection(trained, test_seq):
     tr = tracker.make_tracker(m, test_seq.rig, test_seq.grid, method="M5",
                               body_height=test_seq.subject.height, n_particles=16)
     params = tracker.default_params()
+    # Compiled once, as the tracker's own step is (eager, each frame costs seconds).
+    m1_angles = jax.jit(lambda v: rvm.predict(m.direct_map, v)[0])
+    invert = jax.jit(lambda v, x0: gpdm.invert(m.gpdm, v, x0))
+    refine = jax.jit(lambda v: tracker.inverse(m, v))
     for t in range(test_seq.n_frames):
         sil = jnp.asarray(test_seq.frame_silhouettes(t))
         state = tracker.init(tr, params, jax.random.PRNGKey(t), sil)
-        V, _, _ = tracker._observe(tr, sil)
+        V, _, _ = tracker._observe_jit(tr, sil)
         v = V[state.theta_step]
-        near = np.argmin(np.sum((A - np.asarray(rvm.predict(m.direct_map, v)[0])) ** 2, 1))
-        direct = np.asarray(gpdm.invert(m.gpdm, v, jnp.asarray(X[near])))
-        refined = np.asarray(tracker.inverse(m, v))
+        near = np.argmin(np.sum((A - np.asarray(m1_angles(v))) ** 2, 1))
+        direct = np.asarray(invert(v, jnp.asarray(X[near])))
+        refined = np.asarray(refine(v))
         if np.linalg.norm(direct - refined) > 0.4:
             break
     else:
