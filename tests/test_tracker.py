@@ -187,7 +187,7 @@ def test_particles_move_by_the_gpdm_dynamics_noise_plus_process_noise(extra, tra
     centre = np.asarray(gpdm.mu_X(m.gpdm, x0))
     expected = float(m.gpdm.dyn.kernel.noise()) + extra**2
     np.testing.assert_allclose(np.asarray(new.prior_means), np.broadcast_to(centre, (512, 6)),
-                               atol=1e-5)
+                               atol=1e-4)   # float32 summation order, as below
     assert float(new.prior_spread) ** 2 == pytest.approx(expected, rel=1e-5)
     moved = np.asarray(new.particles, np.float64) - centre
     assert np.abs(moved.mean(0)).max() < 4 * np.sqrt(expected / len(moved))
@@ -223,8 +223,11 @@ def test_second_order_prior_reads_each_particle_and_the_point_before_it(
                            history=jnp.broadcast_to(x_before, state.history.shape))
     new, _ = tracker.step_jit(tr, params, state, jnp.asarray(frames[0]))
     centre = np.asarray(gpdm.mu_X(m.gpdm, jnp.stack([x0, x_before])))
+    # float32: the step and the eager mu_X sum the GP mean in different orders (about
+    # 1e-5 apart); a centre that misreads the history (mu_X([x0, x0]), the points
+    # swapped, the point two frames back) lies 0.1 or more away.
     np.testing.assert_allclose(np.asarray(new.prior_means), np.broadcast_to(centre, (64, 6)),
-                               atol=1e-5)
+                               atol=1e-4)
     np.testing.assert_allclose(np.asarray(new.history)[:, 0], np.broadcast_to(x0, (64, 6)))
     frames[12] = np.zeros_like(frames[12])
     est = _run(tr, tracker.default_params(), test_seq, frames)
@@ -249,7 +252,7 @@ def test_a_bridged_gap_predicts_the_missed_inputs_and_a_reseed_sets_them_at_rest
         state, _ = tracker.step_jit(tr, params, state, frame)
         predicted = np.asarray(gpdm.mu_X(m.gpdm, jnp.asarray(before)))
         np.testing.assert_allclose(np.asarray(state.last_inputs),
-                                   np.stack([predicted, before[0]]), atol=1e-5)
+                                   np.stack([predicted, before[0]]), atol=1e-4)  # float32, as above
     before = np.asarray(state.last_inputs)
     state, _ = tracker.step_jit(tr, params, state, good)
     np.testing.assert_array_equal(np.asarray(state.last_inputs)[1], before[0])
