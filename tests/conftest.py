@@ -10,9 +10,9 @@ from jaxvh import cameras, carve, model, synth
 @pytest.fixture(scope="session", autouse=True)
 def compilation_cache(tmp_path_factory):
     """One JAX compilation cache per test run, shared by the xdist workers: a tracker
-    that two workers compile compiles once (the run's time falls by about a fifth).
-    It lives in the run's temporary folder, so every run starts cold, and pytest
-    keeps the last three."""
+    that two workers compile compiles once (the default run 12-28 % shorter on one
+    2-core machine, 9 % on another: README, *Set up and run*). It lives in the run's
+    temporary folder, so every run starts cold, and pytest keeps the last three."""
     root = tmp_path_factory.getbasetemp()
     shared = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
     jax.config.update("jax_compilation_cache_dir", str(shared / "jax-compilation-cache"))
